@@ -1,0 +1,54 @@
+"""Base class of every pipeline stage.
+
+A stage is a small object holding its compiled kernels; its ``forward`` and
+``backward`` methods take and return ``pyopencl.array.Array`` buffers and only
+enqueue work (no host synchronisation), so a training step never waits between
+kernels. The scalar type is fixed per stage instance: float32 for speed,
+float64 for checking against the torch reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .runtime import Runtime, get_runtime, np_real, read_kernel_source, real_name
+
+
+class Stage:
+    """Holds a runtime, the build-time real type and the stage's defines.
+
+    Subclasses set ``kernel_file`` and fetch kernels with :meth:`kernel`.
+
+    Args:
+        rt: the runtime (default: the process-wide one).
+        dtype: float32 or float64 (numpy or torch dtype, or 'float'/'double').
+        source: replaces the kernel file's text (used by the tests to prove
+            that a deliberately broken kernel is caught).
+        defines: extra ``-D`` build options for compile-time specialisation.
+    """
+
+    kernel_file: str = ""
+
+    def __init__(self, rt: Runtime | None = None, dtype=np.float32,
+                 source: str | None = None, **defines):
+        self.rt = rt or get_runtime()
+        self.real = dtype if dtype in ("float", "double") else real_name(dtype)
+        self.dtype = np_real(self.real)
+        self.source = source
+        self.defines = defines
+
+    def kernel(self, name: str):
+        """The cached ``cl.Kernel`` ``name`` of this stage's file."""
+        source = None
+        if self.source is not None:
+            source = read_kernel_source(self.kernel_file, self.source)
+        return self.rt.kernel(self.kernel_file, name, self.real, self.defines, source)
+
+    def check_dtype(self, **arrays):
+        """Raise TypeError unless every named array has this stage's dtype."""
+        for name, arr in arrays.items():
+            if arr.dtype != self.dtype:
+                raise TypeError(
+                    f"{type(self).__name__}: {name} has dtype {arr.dtype}, "
+                    f"expected {self.dtype}"
+                )
