@@ -38,3 +38,52 @@ def real_of(t: torch.Tensor) -> str:
     if t.dtype == torch.float32:
         return "float"
     raise TypeError(f"expected a float32 or float64 tensor, got {t.dtype}")
+
+
+# -- compositing --------------------------------------------------------------
+
+
+class _Composite(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, sigma, rgb, t_start, t_end, packed_info, background):
+        from .composite import Composite
+
+        st = stage(Composite, real_of(sigma))
+        args = [to_cl(t) for t in (sigma, rgb, t_start, t_end)]
+        args.append(to_cl(packed_info.to(torch.int32)))
+        args.append(to_cl(background))
+        color, opacity, depth = st.forward(*args)
+        ctx.save_for_backward(background)
+        ctx.cl_args = args
+        return to_torch(color), to_torch(opacity), to_torch(depth)
+
+    @staticmethod
+    def backward(ctx, dcolor, dopacity, ddepth):
+        from .composite import Composite
+
+        (background,) = ctx.saved_tensors
+        st = stage(Composite, real_of(dcolor))
+        need_dbg = ctx.needs_input_grad[5]
+        dsigma, drgb, dbg = st.backward(*ctx.cl_args, to_cl(dcolor), to_cl(dopacity),
+                                        to_cl(ddepth), need_dbackground=need_dbg)
+        dbackground = None
+        if need_dbg:
+            dbackground = to_torch(dbg)
+            if background.shape != dbackground.shape:
+                dbackground = dbackground.sum(0).reshape(background.shape)
+        return to_torch(dsigma), to_torch(drgb), None, None, None, dbackground
+
+
+def composite(sigma, rgb, t_start, t_end, packed_info, background):
+    """Composite packed rays with the OpenCL kernel.
+
+    Args:
+        sigma: [S] densities; rgb: [S, 3] colours; t_start, t_end: [S].
+        packed_info: int32 [R, 2] (start, count) per ray; count may be 0.
+        background: [3] or [R, 3].
+
+    Returns:
+        (color [R, 3], opacity [R], depth [R]); differentiable in sigma, rgb
+        and background. See :mod:`clnerf.composite` for the formulas.
+    """
+    return _Composite.apply(sigma, rgb, t_start, t_end, packed_info, background)

@@ -136,6 +136,18 @@ def has_fp64(device) -> bool:
     return "cl_khr_fp64" in device.extensions or bool(device.double_fp_config)
 
 
+def _kernel_arg(value):
+    if isinstance(value, cla.Array):
+        if value.offset:
+            raise ValueError("kernel arguments must start at their buffer's origin")
+        return value.base_data
+    if isinstance(value, (bool, int)) and not isinstance(value, np.generic):
+        return np.int32(value)
+    if isinstance(value, float):
+        raise TypeError("pass float kernel arguments as numpy scalars of the real type")
+    return value
+
+
 class Runtime:
     """One OpenCL context and queue, with program and kernel caches.
 
@@ -218,6 +230,8 @@ class Runtime:
 
         Kernels receive their true sizes as arguments and guard the tail.
         Sizes are tuples (or ints); local_size None lets the driver choose.
+        Python ints are passed as int32; float scalars must be given as numpy
+        scalars of the kernel's real type (e.g. ``self.dtype.type(x)``).
         """
         gs = (global_size,) if np.isscalar(global_size) else tuple(global_size)
         if local_size is not None:
@@ -226,7 +240,7 @@ class Runtime:
         else:
             ls = None
             gs = tuple(max(1, g) for g in gs)
-        kernel.set_args(*[a.data if isinstance(a, cla.Array) else a for a in args])
+        kernel.set_args(*[_kernel_arg(a) for a in args])
         return cl.enqueue_nd_range_kernel(self.queue, kernel, gs, ls, wait_for=wait_for)
 
     # -- buffers ------------------------------------------------------------

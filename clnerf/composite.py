@@ -1,0 +1,96 @@
+"""Volume compositing of packed rays (kernels/composite.cl).
+
+For the samples ``i`` of one ray, with ``dt_i = t_end_i - t_start_i``::
+
+    T_i   = exp(-sum_{j<i} sigma_j dt_j)          (log-space transmittance)
+    w_i   = T_i * (1 - exp(-sigma_i dt_i))         (computed with expm1)
+    color = sum_i w_i rgb_i + T_N * background,    T_N = 1 - opacity
+    opacity = sum_i w_i,   depth = sum_i w_i (t_start_i + t_end_i) / 2
+
+The backward uses the division-free form
+``dL/dsigma_k = dt_k (T_{k+1} g_k - S_k)`` with ``S_k`` a suffix sum taken in a
+reverse sweep (see the kernel file for the derivation).
+"""
+
+from __future__ import annotations
+
+from .stage import Stage
+
+LOCAL_SIZE = 32
+
+
+class Composite(Stage):
+    """Front-to-back compositing, forward and backward, one work-item per ray."""
+
+    kernel_file = "composite.cl"
+
+    def __init__(self, rt=None, dtype="float", source=None, **defines):
+        super().__init__(rt, dtype, source, **defines)
+        self._forward = self.kernel("composite_forward")
+        self._backward = self.kernel("composite_backward")
+
+    @staticmethod
+    def _bg_stride(background, n_rays: int) -> int:
+        if background.shape == (3,) or background.shape == (1, 3):
+            return 0
+        if background.shape == (n_rays, 3):
+            return 3
+        raise ValueError(
+            f"background has shape {background.shape}, expected (3,) or ({n_rays}, 3)"
+        )
+
+    def forward(self, sigma, rgb, t_start, t_end, packed_info, background, out=None):
+        """Composite R packed rays.
+
+        Args:
+            sigma, t_start, t_end: real [S]; rgb: real [S, 3].
+            packed_info: int32 [R, 2] (start, count).
+            background: real [3] (shared) or [R, 3] (per ray).
+            out: optional preallocated (color [R, 3], opacity [R], depth [R]).
+
+        Returns:
+            (color real [R, 3], opacity real [R], depth real [R]).
+        """
+        self.check_dtype(sigma=sigma, rgb=rgb, t_start=t_start, t_end=t_end,
+                         background=background)
+        n_rays = packed_info.shape[0]
+        if out is None:
+            out = (self.rt.empty((n_rays, 3), self.dtype),
+                   self.rt.empty(n_rays, self.dtype),
+                   self.rt.empty(n_rays, self.dtype))
+        color, opacity, depth = out
+        if n_rays:
+            self.rt.launch(self._forward, n_rays, LOCAL_SIZE, int(n_rays),
+                           packed_info, sigma, rgb, t_start, t_end, background,
+                           self._bg_stride(background, n_rays), color, opacity, depth)
+        return color, opacity, depth
+
+    def backward(self, sigma, rgb, t_start, t_end, packed_info, background,
+                 dcolor, dopacity, ddepth, need_dbackground=False, out=None):
+        """Gradients of a loss through :meth:`forward`.
+
+        Args:
+            dcolor: real [R, 3]; dopacity, ddepth: real [R] (the loss gradient
+                with respect to each output; pass zeros for unused outputs).
+            need_dbackground: also return the per-ray background gradient.
+            out: optional preallocated (dsigma [S], drgb [S, 3]).
+
+        Returns:
+            (dsigma real [S], drgb real [S, 3], dbackground real [R, 3] or None).
+            dbackground is per ray; sum it over rays for a shared background.
+        """
+        self.check_dtype(dcolor=dcolor, dopacity=dopacity, ddepth=ddepth)
+        n_rays = packed_info.shape[0]
+        n_samples = sigma.shape[0]
+        if out is None:
+            out = (self.rt.zeros(n_samples, self.dtype),
+                   self.rt.zeros((n_samples, 3), self.dtype))
+        dsigma, drgb = out
+        dbackground = self.rt.empty((n_rays, 3), self.dtype) if need_dbackground else None
+        if n_rays:
+            self.rt.launch(self._backward, n_rays, LOCAL_SIZE, int(n_rays),
+                           packed_info, sigma, rgb, t_start, t_end, background,
+                           self._bg_stride(background, n_rays), dcolor, dopacity,
+                           ddepth, dsigma, drgb, int(need_dbackground),
+                           dbackground if need_dbackground else dsigma)
+        return dsigma, drgb, dbackground

@@ -1,0 +1,138 @@
+/* composite.cl: front-to-back volume compositing of packed rays, and its
+ * backward.
+ *
+ * Per ray r with samples i = start .. start+count-1 (packed_info[r]):
+ *   x_i     = sigma_i dt_i,            dt_i = t_end_i - t_start_i
+ *   tau_i   = sum_{j<i} x_j            (log-space transmittance)
+ *   T_i     = exp(-tau_i),  alpha_i = -expm1(-x_i),  w_i = T_i alpha_i
+ *   color   = sum_i w_i c_i + T_N bg,  opacity = sum_i w_i = 1 - T_N,
+ *   depth   = sum_i w_i (t_start_i + t_end_i) / 2
+ * T_N = exp(-tau_N) is the transmittance left after the last sample; the
+ * kernels use it (and -expm1(-tau_N) for the opacity) instead of 1 - sum w,
+ * which is the same quantity without the cancellation.
+ *
+ * A sample with dt = 0 contributes nothing (x = 0 even when sigma = +inf).
+ * No cumulative product of (1 - alpha), no division by T, no epsilon.
+ */
+
+/* x = sigma dt, defined as 0 for an empty interval so that inf * 0 cannot
+ * produce a NaN. */
+inline real optical_depth(const real sigma, const real dt)
+{
+    return dt > (real)0 ? sigma * dt : (real)0;
+}
+
+/* Forward: one work-item per ray.
+ * packed_info: int32 [R, 2] (start, count)
+ * sigma, t_start, t_end: real [S];  rgb: real [S, 3]
+ * background: real [R or 1, 3], read at r * bg_stride (bg_stride 3 or 0)
+ * color: real [R, 3];  opacity, depth: real [R] */
+__kernel void composite_forward(const int n_rays,
+                                __global const int *packed_info,
+                                __global const real *sigma,
+                                __global const real *rgb,
+                                __global const real *t_start,
+                                __global const real *t_end,
+                                __global const real *background,
+                                const int bg_stride,
+                                __global real *color,
+                                __global real *opacity,
+                                __global real *depth)
+{
+    const int r = get_global_id(0);
+    if (r >= n_rays)
+        return;
+    const int start = packed_info[2 * r];
+    const int end = start + packed_info[2 * r + 1];
+
+    real tau = 0, c0 = 0, c1 = 0, c2 = 0, d = 0;
+    for (int i = start; i < end; ++i) {
+        const real x = optical_depth(sigma[i], t_end[i] - t_start[i]);
+        const real w = exp(-tau) * -expm1(-x);
+        c0 += w * rgb[3 * i];
+        c1 += w * rgb[3 * i + 1];
+        c2 += w * rgb[3 * i + 2];
+        d += w * (real)0.5 * (t_start[i] + t_end[i]);
+        tau += x;
+    }
+    const real t_left = exp(-tau);
+    const __global real *bg = background + r * bg_stride;
+    color[3 * r] = c0 + t_left * bg[0];
+    color[3 * r + 1] = c1 + t_left * bg[1];
+    color[3 * r + 2] = c2 + t_left * bg[2];
+    opacity[r] = -expm1(-tau);
+    depth[r] = d;
+}
+
+/* Backward: one work-item per ray.
+ *
+ * With the per-sample value g_i = dL/dcolor . c_i + dL/dopacity
+ * + dL/ddepth m_i (m_i the interval midpoint) and the background value
+ * g_bg = dL/dcolor . bg, the loss is L(sum_i w_i g_i + T_N g_bg) to first
+ * order, and
+ *   dL/dx_k   = T_{k+1} g_k - S_k,   S_k = sum_{i>k} w_i g_i + T_N g_bg,
+ *   dL/dsigma_k = dt_k dL/dx_k,      dL/dc_k = w_k dL/dcolor,
+ *   dL/dbg    = T_N dL/dcolor.
+ * S_k is accumulated as a true suffix sum in a reverse sweep. The exclusive
+ * prefix tau_k is needed in that reverse order, so a first forward sweep
+ * writes it into dsigma (used as scratch), which the reverse sweep then
+ * overwrites with the gradient.
+ *
+ * dcolor: real [R, 3];  dopacity, ddepth: real [R]
+ * dsigma: real [S];  drgb: real [S, 3]
+ * dbackground: real [R, 3] per ray (the caller sums it for a shared
+ * background), written only when dbg_out is nonzero. */
+__kernel void composite_backward(const int n_rays,
+                                 __global const int *packed_info,
+                                 __global const real *sigma,
+                                 __global const real *rgb,
+                                 __global const real *t_start,
+                                 __global const real *t_end,
+                                 __global const real *background,
+                                 const int bg_stride,
+                                 __global const real *dcolor,
+                                 __global const real *dopacity,
+                                 __global const real *ddepth,
+                                 __global real *dsigma,
+                                 __global real *drgb,
+                                 const int dbg_out,
+                                 __global real *dbackground)
+{
+    const int r = get_global_id(0);
+    if (r >= n_rays)
+        return;
+    const int start = packed_info[2 * r];
+    const int end = start + packed_info[2 * r + 1];
+    const real dc0 = dcolor[3 * r], dc1 = dcolor[3 * r + 1], dc2 = dcolor[3 * r + 2];
+    const real dop = dopacity[r], ddep = ddepth[r];
+
+    real tau = 0;
+    for (int i = start; i < end; ++i) {
+        dsigma[i] = tau;
+        tau += optical_depth(sigma[i], t_end[i] - t_start[i]);
+    }
+
+    const real t_left = exp(-tau);
+    const __global real *bg = background + r * bg_stride;
+    real suffix = t_left * (dc0 * bg[0] + dc1 * bg[1] + dc2 * bg[2]);
+    for (int i = end - 1; i >= start; --i) {
+        const real dt = t_end[i] - t_start[i];
+        const real x = optical_depth(sigma[i], dt);
+        const real tau_i = dsigma[i];
+        const real w = exp(-tau_i) * -expm1(-x);
+        const real t_next = exp(-(tau_i + x));
+        const real c0 = rgb[3 * i], c1 = rgb[3 * i + 1], c2 = rgb[3 * i + 2];
+        const real g = dc0 * c0 + dc1 * c1 + dc2 * c2 + dop
+                       + ddep * (real)0.5 * (t_start[i] + t_end[i]);
+        dsigma[i] = dt > (real)0 ? dt * (t_next * g - suffix) : (real)0;
+        drgb[3 * i] = w * dc0;
+        drgb[3 * i + 1] = w * dc1;
+        drgb[3 * i + 2] = w * dc2;
+        suffix += w * g;
+    }
+    if (dbg_out) {
+        dbackground[3 * r] = t_left * dc0;
+        dbackground[3 * r + 1] = t_left * dc1;
+        dbackground[3 * r + 2] = t_left * dc2;
+    }
+}
