@@ -1,0 +1,83 @@
+"""The OpenCL runtime: device choice, caches and its error messages."""
+
+import numpy as np
+import pyopencl as cl
+import pytest
+
+from clnerf import runtime
+from clnerf.errors import BuildError, DeviceError
+from clnerf.runtime import Runtime, select_device
+
+SOURCE = "__kernel void scale(__global real *x, const real a) { x[get_global_id(0)] *= a; }"
+
+
+def test_default_device_is_a_cpu_when_there_is_one(monkeypatch):
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    devices = runtime.list_devices()
+    chosen = select_device()
+    if any(d.type & cl.device_type.CPU for d in devices):
+        assert chosen.type & cl.device_type.CPU
+
+
+def test_device_spec_by_index_and_by_name(monkeypatch):
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    first = cl.get_platforms()[0].get_devices()[0]
+    assert select_device("0:0") == first
+    assert select_device("0") == first
+    assert select_device(first.name[:6].lower()) .name == first.name
+    monkeypatch.setenv("PYOPENCL_CTX", "0:0")
+    assert select_device() == first
+
+
+@pytest.mark.parametrize("spec", ["99", "0:99", "no-such-device-anywhere"])
+def test_bad_device_spec_is_a_clear_error(spec):
+    with pytest.raises(DeviceError, match="device spec"):
+        select_device(spec)
+
+
+def test_no_platform_says_how_to_install_pocl(monkeypatch):
+    def no_platforms():
+        raise cl.LogicError("clGetPlatformIDs", cl.status_code.PLATFORM_NOT_FOUND_KHR, "")
+
+    monkeypatch.setattr(cl, "get_platforms", no_platforms)
+    with pytest.raises(DeviceError, match="pocl"):
+        select_device()
+
+
+def test_programs_and_kernels_are_built_once(rt):
+    builds = rt.builds
+    k1 = rt.kernel("x.cl", "scale", "float", source=runtime.read_kernel_source("x.cl", SOURCE))
+    k2 = rt.kernel("x.cl", "scale", "float", source=runtime.read_kernel_source("x.cl", SOURCE))
+    assert k1 is k2 and rt.builds == builds + 1
+    rt.kernel("x.cl", "scale", "double", source=runtime.read_kernel_source("x.cl", SOURCE))
+    assert rt.builds == builds + 2
+
+
+@pytest.mark.parametrize("real", ["float", "double"])
+def test_real_type_is_chosen_at_build_time(rt, real):
+    if real == "double" and not runtime.has_fp64(rt.device):
+        pytest.skip("no fp64 on this device")
+    dtype = runtime.np_real(real)
+    kernel = rt.kernel("x.cl", "scale", real, source=runtime.read_kernel_source("x.cl", SOURCE))
+    x = rt.to_device(np.array([1.0, 1.0 / 3.0], dtype))
+    rt.launch(kernel, 2, None, x, dtype.type(3.0))
+    np.testing.assert_array_equal(x.get(), np.array([1.0, 1.0 / 3.0], dtype) * dtype.type(3))
+
+
+def test_build_failure_carries_the_build_log(rt):
+    broken = runtime.read_kernel_source("broken.cl", "__kernel void f() { undeclared_name = 1; }")
+    with pytest.raises(BuildError, match="undeclared_name") as info:
+        rt.kernel("broken.cl", "f", source=broken)
+    assert "broken.cl" in str(info.value)
+
+
+def test_float64_on_a_device_without_fp64_says_so(monkeypatch):
+    rt = Runtime()
+    monkeypatch.setattr(runtime, "has_fp64", lambda device: False)
+    with pytest.raises(DeviceError, match="float64"):
+        rt.kernel("composite.cl", "composite_forward", "double")
+
+
+def test_missing_kernel_name_is_a_build_error(rt):
+    with pytest.raises(BuildError, match="no kernel"):
+        rt.kernel("composite.cl", "no_such_kernel")
