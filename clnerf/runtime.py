@@ -143,7 +143,7 @@ def _kernel_arg(value):
         return value.base_data
     if isinstance(value, (bool, int)) and not isinstance(value, np.generic):
         return np.int32(value)
-    if isinstance(value, float):
+    if type(value) is float:
         raise TypeError("pass float kernel arguments as numpy scalars of the real type")
     return value
 
