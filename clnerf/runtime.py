@@ -136,6 +136,13 @@ def has_fp64(device) -> bool:
     return "cl_khr_fp64" in device.extensions or bool(device.double_fp_config)
 
 
+def _build_log(program, device) -> str:
+    try:
+        return program.get_build_info(device, cl.program_build_info.LOG).strip()
+    except cl.Error:
+        return ""
+
+
 def _kernel_arg(value):
     if isinstance(value, cla.Array):
         if value.offset:
@@ -200,7 +207,7 @@ class Runtime:
             try:
                 prg.build(options=list(opts))
             except cl.RuntimeError as exc:
-                log = getattr(exc, "what", lambda: str(exc))()
+                log = _build_log(prg, self.device) or str(exc)
                 raise BuildError(
                     f"building kernels/{filename} with {' '.join(opts)} failed "
                     f"on {self.device.name}:\n{log}"
