@@ -58,8 +58,14 @@ def read_kernel_source(filename: str, body: str | None = None) -> str:
 
 
 def real_name(dtype) -> str:
-    """OpenCL scalar name for a numpy/torch float dtype: 'float' or 'double'."""
-    name = str(dtype).replace("torch.", "")
+    """OpenCL scalar name of a numpy/torch float dtype (or of 'float' or
+    'double' themselves): 'float' or 'double'."""
+    if isinstance(dtype, str):
+        name = dtype
+    elif type(dtype).__module__.startswith("torch"):
+        name = str(dtype).replace("torch.", "")
+    else:
+        name = np.dtype(dtype).name
     if name in ("float32", "float"):
         return "float"
     if name in ("float64", "double"):
@@ -171,6 +177,7 @@ class Runtime:
         self.profiling = profiling
         self._programs: dict[tuple, cl.Program] = {}
         self._kernels: dict[tuple, cl.Kernel] = {}
+        self._typed: set = set()  # kernels whose scalar argument types are declared
         self.builds = 0  # number of programs actually compiled (for tests)
 
     # -- building -----------------------------------------------------------
@@ -247,7 +254,14 @@ class Runtime:
         else:
             ls = None
             gs = tuple(max(1, g) for g in gs)
-        kernel.set_args(*[_kernel_arg(a) for a in args])
+        args = [_kernel_arg(a) for a in args]
+        if kernel not in self._typed:
+            # Declared scalar types make set_args ~6x cheaper (pyopencl
+            # otherwise inspects each numpy scalar, ~8 us apiece).
+            kernel.set_scalar_arg_dtypes(
+                [None if isinstance(a, cl.MemoryObjectHolder) else a.dtype for a in args])
+            self._typed.add(kernel)
+        kernel.set_args(*args)
         return cl.enqueue_nd_range_kernel(self.queue, kernel, gs, ls, wait_for=wait_for)
 
     # -- buffers ------------------------------------------------------------
@@ -255,7 +269,8 @@ class Runtime:
         shape = (shape,) if np.isscalar(shape) else tuple(shape)
         # Zero-size buffers are illegal in OpenCL; keep one element behind them.
         if int(np.prod(shape)) == 0:
-            return cla.empty(self.queue, (1,), dtype)[:0].reshape(shape)
+            one = cl.Buffer(self.context, cl.mem_flags.READ_WRITE, np.dtype(dtype).itemsize)
+            return cla.Array(self.queue, shape, dtype, data=one)
         return cla.empty(self.queue, shape, dtype)
 
     def zeros(self, shape, dtype) -> cla.Array:

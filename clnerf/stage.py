@@ -32,7 +32,7 @@ class Stage:
     def __init__(self, rt: Runtime | None = None, dtype=np.float32,
                  source: str | None = None, **defines):
         self.rt = rt or get_runtime()
-        self.real = dtype if dtype in ("float", "double") else real_name(dtype)
+        self.real = real_name(dtype)
         self.dtype = np_real(self.real)
         self.source = source
         self.defines = defines

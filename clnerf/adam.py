@@ -1,0 +1,126 @@
+"""Adam on flat parameter buffers (kernels/adam.cl), and a learning-rate schedule.
+
+One step, per element, with torch.optim.Adam semantics (Kingma & Ba 2015,
+bias-corrected; ``weight_decay`` is the L2 penalty added to the gradient)::
+
+    g = grad + weight_decay * param
+    m = beta1 m + (1 - beta1) g
+    v = beta2 v + (1 - beta2) g^2
+    param -= lr * (m / (1 - beta1^t)) / (sqrt(v / (1 - beta2^t)) + eps)
+
+The learning rate and the step count ``t`` are kernel arguments (``1 - beta``
+and the bias corrections are computed on the host in double precision), so a
+schedule changes them every step without a rebuild. Each parameter buffer is
+one launch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .runtime import real_name
+from .stage import Stage
+
+LOCAL_SIZE = 64
+
+
+class Adam(Stage):
+    """Adam over device parameter buffers, updated in place.
+
+    Args:
+        params: list of ``(param, grad)`` pyopencl arrays, each pair of equal
+            size (any shapes: both are used as flat views) and all of one real
+            dtype, float32 or float64. The stage reads ``grad`` at every
+            :meth:`step`; whoever computes the gradients writes into it.
+        rt: the runtime (default: the process-wide one).
+        betas: ``(beta1, beta2)``, the moment decay rates.
+        eps: added to the root of the second moment.
+        weight_decay: L2 penalty coefficient (torch.optim.Adam's, not AdamW's).
+        source: replacement text of ``kernels/adam.cl`` (mutation tests).
+    """
+
+    kernel_file = "adam.cl"
+
+    def __init__(self, params, rt=None, betas=(0.9, 0.999), eps: float = 1e-8,
+                 weight_decay: float = 0.0, source: str | None = None):
+        self.params = [tuple(pair) for pair in params]
+        if not self.params:
+            raise ValueError("Adam needs at least one (param, grad) pair")
+        super().__init__(rt, real_name(self.params[0][0].dtype), source)
+        for k, (param, grad) in enumerate(self.params):
+            self.check_dtype(**{f"param {k}": param, f"grad {k}": grad})
+            if param.size != grad.size:
+                raise ValueError(f"param {k} has {param.size} elements but its grad has {grad.size}")
+        self.beta1, self.beta2 = betas
+        real = self.dtype.type
+        self._constants = (real(1.0 - self.beta1), real(1.0 - self.beta2), real(eps),
+                           real(weight_decay))
+        self.m = [self.rt.zeros(param.shape, self.dtype) for param, _ in self.params]
+        self.v = [self.rt.zeros(param.shape, self.dtype) for param, _ in self.params]
+        self.step_count = 0
+        self._step = self.kernel("adam_step")
+
+    def step(self, lr: float):
+        """Enqueue one Adam step at learning rate ``lr`` on every buffer."""
+        self.step_count += 1
+        real = self.dtype.type
+        bias1 = 1.0 - self.beta1 ** self.step_count
+        bias2 = 1.0 - self.beta2 ** self.step_count
+        per_step = (real(lr), real(bias1), real(bias2))
+        for (param, grad), m, v in zip(self.params, self.m, self.v):
+            # param, grad, m, v: real [n] (flat views of one parameter tensor)
+            self.rt.launch(self._step, param.size, LOCAL_SIZE, param.size,
+                           param, grad, m, v, *self._constants, *per_step)
+
+    def state_dict(self) -> dict:
+        """The optimizer state as host arrays, for checkpoints (waits for the queue).
+
+        Returns ``{"step": int, "m": [ndarray], "v": [ndarray]}``, one array
+        per parameter, shaped like it.
+        """
+        return {"step": self.step_count,
+                "m": [m.get() for m in self.m],
+                "v": [v.get() for v in self.v]}
+
+    def load_state_dict(self, state: dict):
+        """Restore a :meth:`state_dict` taken from an Adam over the same parameter shapes."""
+        for key in ("m", "v"):
+            arrays = state[key]
+            if len(arrays) != len(self.params):
+                raise ValueError(f"state has {len(arrays)} {key} arrays for {len(self.params)} parameters")
+            for k, (array, buf) in enumerate(zip(arrays, getattr(self, key))):
+                if tuple(np.shape(array)) != buf.shape:
+                    raise ValueError(f"state {key}[{k}] has shape {np.shape(array)}, expected {buf.shape}")
+                buf.set(np.ascontiguousarray(array, dtype=self.dtype))
+        self.step_count = int(state["step"])
+
+
+@dataclass(frozen=True)
+class ExponentialDecay:
+    """Learning rate decaying exponentially from ``lr0`` to ``lr1`` over ``steps``
+    steps, held at ``lr1`` afterwards, with an optional linear warm-up.
+
+    For the step index ``t = 0, 1, ...`` (the number of steps already taken)::
+
+        lr(t) = lr0 (lr1 / lr0)^(min(t, steps) / steps) * min(1, (t + 1) / warmup)
+
+    (the warm-up factor is 1 when ``warmup = 0``).
+    """
+
+    lr0: float
+    lr1: float
+    steps: int
+    warmup: int = 0
+
+    def __post_init__(self):
+        if not (self.lr0 > 0 and self.lr1 > 0):
+            raise ValueError(f"learning rates must be > 0, got lr0={self.lr0}, lr1={self.lr1}")
+        if self.steps < 1 or self.warmup < 0:
+            raise ValueError(f"need steps >= 1 and warmup >= 0, got {self.steps}, {self.warmup}")
+
+    def __call__(self, t: int) -> float:
+        decay = (self.lr1 / self.lr0) ** (min(t, self.steps) / self.steps)
+        ramp = min(1.0, (t + 1) / self.warmup) if self.warmup else 1.0
+        return self.lr0 * decay * ramp

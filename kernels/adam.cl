@@ -1,0 +1,33 @@
+/* adam.cl: one Adam step (Kingma & Ba 2015) over a flat parameter buffer, in
+ * place, with torch.optim.Adam semantics. For element i at step t (1-based):
+ *   g     = grad + weight_decay * param          (L2 penalty, as torch.optim.Adam)
+ *   m     = beta1 m + (1 - beta1) g   = m + (1 - beta1) (g - m)
+ *   v     = beta2 v + (1 - beta2) g^2 = v + (1 - beta2) (g^2 - v)
+ *   param = param - lr * (m / bias1) / (sqrt(v / bias2) + eps)
+ * with bias1 = 1 - beta1^t, bias2 = 1 - beta2^t. The host computes 1 - beta
+ * and the bias corrections in double precision (1 - beta cancels badly in
+ * float32 for beta near 1: 1 - 0.999f is 0.001 to only 1.3e-5) and passes
+ * them, the learning rate included, as arguments each step.
+ */
+
+/* param, grad, m, v: real [n], flat views of one parameter tensor, its
+ * gradient and its two moment estimates. */
+__kernel void adam_step(const int n,
+                        __global real *param,
+                        __global const real *grad,
+                        __global real *m,
+                        __global real *v,
+                        const real one_minus_beta1, const real one_minus_beta2,
+                        const real eps, const real weight_decay,
+                        const real lr, const real bias1, const real bias2)
+{
+    const int i = get_global_id(0);
+    if (i >= n)
+        return;
+    const real g = grad[i] + weight_decay * param[i];
+    const real m_i = m[i] + one_minus_beta1 * (g - m[i]);
+    const real v_i = v[i] + one_minus_beta2 * (g * g - v[i]);
+    m[i] = m_i;
+    v[i] = v_i;
+    param[i] -= lr * (m_i / bias1) / (sqrt(v_i / bias2) + eps);
+}

@@ -1,0 +1,149 @@
+"""Field-head activations against the torch reference and torch autograd."""
+
+import numpy as np
+import pytest
+import torch
+
+from clnerf import reference
+from clnerf.blocked import from_blocked, to_blocked
+from clnerf.field_head import FieldHead
+from clnerf.runtime import real_name
+
+from mutation import mutated_source
+from numerics import elementwise_rel_err
+
+DENSITIES = ["trunc_exp", "softplus", "relu"]
+F64_TOL = 1e-10
+# float32, elementwise (absolute below the smallest normal float): exp, log1p
+# and the divisions are a few ulp each, and the rounding of raw + bias
+# (2^-24 |x|) is amplified by exp's condition number |x| <= EXP_MAX = 88:
+# 88 * 2^-24 = 5.2e-6 in the worst case (7e-7 measured).
+F32_TOL = 1e-5
+EXTREMES = np.array([-1e4, -1e3, -100, -88.7, -20, -15.5, -1, -1e-7, 0, 1e-7, 1, 14.9,
+                     15, 15.1, 20, 87.9, 88, 88.1, 88.7, 100, 1e3, 1e4])
+
+
+def run_kernel(stage, raw_rows, dsigma, drgb):
+    """sigma [S], rgb [S, 3] and draw [NB, 4, 16] from the stage. The padding
+    lanes of raw hold NaN, which must not leak into any result, and draw
+    starts as NaN, so that every lane must be written."""
+    rt = stage.rt
+    blocked = to_blocked(raw_rows)
+    tail = raw_rows.shape[0] % 16
+    if tail:
+        blocked[-1, :, tail:] = np.nan
+    raw = rt.to_device(blocked)
+    sigma, rgb = stage.forward(raw, raw_rows.shape[0])
+    draw = rt.to_device(np.full(raw.shape, np.nan, stage.dtype))
+    stage.backward(raw, rt.to_device(dsigma), rt.to_device(drgb), draw=draw)
+    return sigma.get(), rgb.get(), draw.get()
+
+
+def run_reference(stage, raw_rows, dsigma, drgb):
+    """sigma, rgb and draw rows [S, 4] from the float64 reference and autograd."""
+    raw = torch.tensor(raw_rows, dtype=torch.float64, requires_grad=True)
+    sigma, rgb = reference.field_head(raw, stage.density, float(stage.density_bias))
+    upstream = [torch.tensor(u, dtype=torch.float64) for u in (dsigma, drgb)]
+    ((sigma * upstream[0]).sum() + (rgb * upstream[1]).sum()).backward()
+    return sigma.detach().numpy(), rgb.detach().numpy(), raw.grad.numpy()
+
+
+ERROR_NAMES = ("sigma", "rgb", "draw", "draw padding")
+
+
+def head_errors(stage, raw_rows, rng):
+    """Elementwise relative errors of sigma, rgb and draw, and the largest
+    magnitude in draw's padding lanes (which must be zero). A NaN or infinite
+    result against a finite reference is an infinite error."""
+    n = raw_rows.shape[0]
+    dsigma = rng.normal(size=n).astype(stage.dtype)
+    drgb = rng.normal(size=(n, 3)).astype(stage.dtype)
+    sigma, rgb, draw = run_kernel(stage, raw_rows, dsigma, drgb)
+    want = run_reference(stage, raw_rows, dsigma, drgb)
+    floor = np.finfo(stage.dtype).tiny
+    errors = [elementwise_rel_err(g, w, floor)
+              for g, w in zip((sigma, rgb, from_blocked(draw, n)), want)]
+    padding = draw.transpose(0, 2, 1).reshape(-1, 4)[n:]
+    errors.append(elementwise_rel_err(padding, np.zeros_like(padding), 1.0))
+    return dict(zip(ERROR_NAMES, errors))
+
+
+def extreme_rows(dtype):
+    """Every pair of EXTREMES as (raw density, raw colour), in all three channels."""
+    x, y = np.meshgrid(EXTREMES, EXTREMES)
+    return np.stack([x.ravel(), y.ravel(), -y.ravel(), y.ravel() / 2], 1).astype(dtype)
+
+
+def tolerance(dtype):
+    return F64_TOL if dtype == np.float64 else F32_TOL
+
+
+@pytest.mark.parametrize("n_samples", [1, 17, 100003])
+@pytest.mark.parametrize("density_bias", [0.0, -1.5])
+@pytest.mark.parametrize("density", DENSITIES)
+def test_field_head_matches_reference(rt, dtype, rng, density, density_bias, n_samples):
+    stage = FieldHead(rt, real_name(dtype), density=density, density_bias=density_bias)
+    raw_rows = rng.normal(0, 3, size=(n_samples, 4)).astype(dtype)
+    errors = head_errors(stage, raw_rows, rng)
+    assert max(errors.values()) <= tolerance(dtype), errors
+
+
+@pytest.mark.parametrize("density", DENSITIES)
+def test_extreme_raw_values_stay_finite_and_accurate(rt, dtype, rng, density):
+    stage = FieldHead(rt, real_name(dtype), density=density, density_bias=0.5)
+    errors = head_errors(stage, extreme_rows(dtype), rng)
+    # the reference is finite throughout, so a finite error means finite results
+    assert max(errors.values()) <= tolerance(dtype), errors
+
+
+def test_trunc_exp_clamps(rt):
+    """Forward exp(min(x, 88)), gradient exp(min(x, 15)), from the definition."""
+    stage = FieldHead(rt, "double")
+    raw_rows = np.zeros((4, 4))
+    raw_rows[:, 0] = [-1e4, 10, 20, 100]
+    sigma, _, draw = run_kernel(stage, raw_rows, np.ones(4), np.zeros((4, 3)))
+    np.testing.assert_allclose(sigma, [0, np.exp(10), np.exp(20), np.exp(88)], rtol=1e-14)
+    np.testing.assert_allclose(from_blocked(draw, 4)[:, 0],
+                               [0, np.exp(10), np.exp(15), np.exp(15)], rtol=1e-14)
+
+
+def test_no_samples(rt):
+    stage = FieldHead(rt, "float")
+    sigma, rgb, draw = run_kernel(stage, np.zeros((0, 4), np.float32), np.zeros(0, np.float32),
+                                  np.zeros((0, 3), np.float32))
+    assert sigma.shape == (0,) and rgb.shape == (0, 3) and draw.shape == (0, 4, 16)
+
+
+def test_bad_input_is_refused(rt):
+    with pytest.raises(ValueError, match="not supported"):
+        FieldHead(rt, "float", density="exp")
+    stage = FieldHead(rt, "float")
+    raw = rt.zeros((2, 4, 16), np.float32)
+    with pytest.raises(ValueError, match="blocked"):
+        stage.forward(raw, 40)
+    with pytest.raises(ValueError, match="rgb"):
+        stage.forward(raw, 20, rgb=rt.zeros((20, 4), np.float32))
+    with pytest.raises(ValueError, match="drgb"):
+        stage.backward(raw, rt.zeros(20, np.float32), rt.zeros((19, 3), np.float32))
+    with pytest.raises(TypeError, match="dtype"):
+        stage.forward(rt.zeros((2, 4, 16), np.float64), 20)
+
+
+@pytest.mark.parametrize("density,old,new", [
+    ("relu", "rgb + 3 * first + c, 3", "rgb + 3 * first, 3"),  # wrong colour index
+    ("relu", "e / ((1 + e) * (1 + e))", "e / (1 + e)"),  # wrong sigmoid gradient
+    ("trunc_exp", "exp(fmin(x, (real)EXP_GRAD_MAX))", "exp(x)"),  # gradient unclamped
+    ("trunc_exp", "exp(fmin(x, (real)EXP_MAX))", "exp(fmin(x, (real)EXP_GRAD_MAX))"),
+    ("softplus", "log1p(exp(-fabs(x))) + fmax(x, (real)0)", "log1p(exp(-fabs(x)))"),
+    ("relu", "select((real16)(0), (real16)(1), x > 0)", "(real16)(1)"),  # relu gradient
+    ("relu", "density_grad(x + density_bias)", "density_grad(x)"),  # bias dropped
+    ("relu", "vstore16(select(zero, dy, lane < count),", "vstore16(dy,"),  # padding unmasked
+], ids=["colour-index", "sigmoid-grad", "grad-clamp", "forward-clamp", "softplus",
+        "relu-grad", "backward-bias", "padding"])
+def test_broken_kernel_is_caught(rt, rng, density, old, new):
+    source = mutated_source("field_head.cl", old, new)
+    broken = FieldHead(rt, "double", density=density, density_bias=0.5, source=source)
+    raw_rows = np.concatenate([rng.normal(0, 3, size=(1000, 4)), extreme_rows(np.float64)])
+    with np.errstate(all="ignore"):
+        errors = head_errors(broken, raw_rows, rng)
+    assert not max(errors.values()) <= 1e-3, "the broken kernel went unnoticed"
