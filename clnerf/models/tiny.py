@@ -1,0 +1,82 @@
+"""Model "tiny": the tiny-NeRF family built from the core kernels.
+
+    sigma, rgb = head(MLP(frequency_encode(x)))
+
+positions ``x`` mapped from the scene box to [-1, 1]^3, a ReLU MLP with an
+optional skip connection that feeds the encoded input again into a later
+layer, ``trunc_exp`` density and sigmoid colour. No view dependence: the
+tiny-NeRF notebook has none and it halves nothing but quality on glossy
+surfaces, which this model is too small to fit in minutes anyway.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..blocked import BLOCK, n_blocks
+from ..encoding_frequency import FrequencyEncoding
+from ..field_head import RAW_FEATURES, FieldHead
+from ..mlp import MLP, MLPConfig
+
+
+@dataclass(frozen=True)
+class TinyConfig:
+    """Hyper-parameters of the tiny model (JSON-able)."""
+
+    pos_freqs: int = 8  # L, octaves of the position encoding (the seed used 10)
+    width: int = 128  # features of each hidden layer
+    depth: int = 4  # hidden layers
+    skip: int | None = None  # hidden layer whose input is [h, encoded x] again
+    density: str = "trunc_exp"  # density activation: trunc_exp, softplus or relu
+    density_bias: float = 0.0  # added to the raw density before the activation
+
+
+class TinyField:
+    """Frequency encoding -> MLP -> (sigma, rgb), forward and backward."""
+
+    def __init__(self, rt, dtype, config: TinyConfig, seed: int = 0):
+        self.config = config
+        self.encoding = FrequencyEncoding(rt, dtype, config.pos_freqs, include_input=True)
+        n_in = self.encoding.n_outputs(3)
+        self.mlp = MLP(rt, dtype, MLPConfig(n_in, config.width, config.depth, RAW_FEATURES,
+                                            config.skip, "relu", "none"), seed)
+        self.head = FieldHead(rt, dtype, config.density, config.density_bias)
+        self.rt, self.dtype = self.mlp.rt, self.mlp.dtype
+        self._capacity = -1
+
+    def _grow(self, n: int):
+        """Encoding, head and gradient buffers for at least n samples."""
+        if n <= self._capacity:
+            return
+        nb = n_blocks(n)
+        # encoded: real [NB, F, 16]; raw gradient: real [NB, 4, 16]
+        self._encoded = self.rt.empty((nb, self.mlp.config.n_in, BLOCK), self.dtype)
+        self._draw = self.rt.empty((nb, RAW_FEATURES, BLOCK), self.dtype)
+        # sigma: real [S]; rgb: real [S, 3]
+        self._sigma = self.rt.empty(n, self.dtype)
+        self._rgb = self.rt.empty((n, 3), self.dtype)
+        self._capacity = n
+
+    def forward(self, positions, directions, n: int):
+        """Density and colour of n samples.
+
+        Args:
+            positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
+            directions: real [NB, 3, 16] blocked (unused by this model).
+        Returns:
+            (sigma real [n], rgb real [n, 3]), owned by the field.
+        """
+        self._grow(n)
+        nb = n_blocks(n)
+        encoded = self.encoding.forward(positions, n, out=self._encoded[:nb])
+        self._raw = self.mlp.forward(encoded, n)
+        return self.head.forward(self._raw, n, self._sigma[:n], self._rgb[:n])
+
+    def backward(self, dsigma, drgb, n: int):
+        """Parameter gradients from dsigma real [n] and drgb real [n, 3] of
+        the last forward (no gradient flows into the positions)."""
+        draw = self.head.backward(self._raw, dsigma, drgb, self._draw[:n_blocks(n)])
+        self.mlp.backward(draw, n, need_dx=False)
+
+    def parameters(self):
+        return self.mlp.parameters()
