@@ -1,0 +1,109 @@
+"""Datasets: images, cameras and scene bounds for training and evaluation.
+
+:func:`load_dataset` reads any supported format into one :class:`Dataset`
+(see :mod:`clnerf.data.dataset` for the conventions):
+
+- a folder with ``transforms_train.json`` (and ``_test``/``_val``):
+  Blender / NeRF-synthetic (:mod:`clnerf.data.blender`);
+- a folder with ``transforms.json``, or that file: instant-ngp or nerfstudio
+  (:mod:`clnerf.data.ngp`);
+- a ``.npz`` file: tiny-NeRF (:mod:`clnerf.data.npz`);
+- None: the built-in procedural scene (:mod:`clnerf.data.builtin`), so that
+  training works with no download.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError, UsageError
+from .blender import TEST_FILES, TRAIN_FILE, is_blender_folder, load_blender
+from .builtin import load_builtin
+from .dataset import EVERY_8TH_HELD_OUT, OWN_TEST_SPLIT, Dataset, Split
+from .ngp import TRANSFORMS_FILE, load_ngp
+from .npz import load_npz
+
+__all__ = ["Dataset", "Split", "load_dataset", "OWN_TEST_SPLIT", "EVERY_8TH_HELD_OUT"]
+
+EXPECTED = (
+    f"expected a Blender / NeRF-synthetic folder (with {TRAIN_FILE}), an instant-ngp / "
+    f"nerfstudio folder or file ({TRANSFORMS_FILE}), or a tiny-NeRF .npz file"
+)
+
+
+def load_dataset(
+    path: str | os.PathLike | None = None,
+    downscale: int = 1,
+    background=(1.0, 1.0, 1.0),
+    *,
+    allow_outside: bool = False,
+    seed: int = 0,
+    progress: bool = True,
+) -> Dataset:
+    """Load the dataset at ``path`` (None: the built-in scene).
+
+    Args:
+        path: a dataset folder, a ``transforms.json`` / ``transforms_train.json``
+            file, a ``.npz`` file, or None for the built-in scene.
+        downscale: integer factor K; images are area-averaged over K x K
+            blocks (premultiplied, then composited) and intrinsics divided by
+            K. K must divide the image size.
+        background: RGB in [0, 1] that transparent pixels are composited onto.
+        allow_outside: accept image paths that leave the dataset folder
+            (``..`` or absolute paths elsewhere).
+        seed: placement and colours of the built-in scene.
+        progress: show a progress bar while decoding many images.
+
+    Raises:
+        UsageError: ``downscale`` or ``background`` out of range.
+        DataError: the data cannot be used as given; the message names the
+            file and field at fault.
+    """
+    downscale = _checked_downscale(downscale)
+    background = _checked_background(background)
+    if path is None:
+        return load_builtin(seed, downscale, background)
+    path = Path(path)
+    if path.is_dir():
+        return _load_folder(path, downscale, background, allow_outside, progress)
+    if not path.exists():
+        raise DataError(f"{path}: no such file or folder ({EXPECTED})")
+    if path.suffix.lower() == ".npz":
+        return load_npz(path, downscale, background)
+    if path.name in (TRAIN_FILE, *TEST_FILES):
+        return load_blender(path.parent, downscale, background, allow_outside, progress)
+    if path.suffix.lower() == ".json":
+        return load_ngp(path, downscale, background, allow_outside, progress)
+    raise DataError(f"{path}: unknown kind of file: {EXPECTED}")
+
+
+def _load_folder(
+    folder: Path, downscale: int, background, allow_outside: bool, progress: bool
+) -> Dataset:
+    if is_blender_folder(folder):
+        return load_blender(folder, downscale, background, allow_outside, progress)
+    if (folder / TRANSFORMS_FILE).is_file():
+        return load_ngp(folder / TRANSFORMS_FILE, downscale, background, allow_outside, progress)
+    if not any(folder.iterdir()):
+        raise DataError(f"{folder}: the folder is empty: {EXPECTED}")
+    raise DataError(f"{folder}: no {TRAIN_FILE} or {TRANSFORMS_FILE} in this folder: {EXPECTED}")
+
+
+def _checked_downscale(downscale) -> int:
+    if isinstance(downscale, bool) or not isinstance(downscale, (int, np.integer)) or downscale < 1:
+        raise UsageError(f"downscale must be a positive integer, got {downscale!r}")
+    return int(downscale)
+
+
+def _checked_background(background) -> np.ndarray:
+    message = f"background must be three numbers in [0, 1] (RGB), got {background!r}"
+    try:
+        colour = np.asarray(background, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise UsageError(message) from None
+    if colour.shape != (3,) or not np.all((colour >= 0) & (colour <= 1)):
+        raise UsageError(message)
+    return colour.astype(np.float32)

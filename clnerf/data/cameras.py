@@ -1,0 +1,117 @@
+"""Camera geometry: focal lengths, look-at poses, and scene boxes from cameras.
+
+Poses are camera-to-world float [N, 4, 4] in the OpenGL convention (the camera
+looks down -z); see :mod:`clnerf.data.dataset`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import DataError
+
+NERF_SYNTHETIC_HALF_SIZE = 1.5  # the scene box of NeRF-synthetic is [-1.5, 1.5]^3
+NERF_SYNTHETIC_NEAR = 2.0  # and its rays are sampled over [2, 6]
+NERF_SYNTHETIC_FAR = 6.0
+NEAR_FLOOR = 0.01  # near is at least this fraction of the box diagonal
+
+
+def focal_from_angle(angle: float, size: float) -> float:
+    """Focal length in pixels of a pinhole camera whose field of view spans
+    ``angle`` radians over ``size`` pixels."""
+    return 0.5 * size / math.tan(0.5 * angle)
+
+
+def look_at(eyes: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera-to-world poses float32 [N, 4, 4] for cameras at ``eyes`` [N, 3]
+    looking at ``target`` [3], rolled so that world ``up`` is up in the image.
+    No eye may sit straight above or below the target."""
+    forward = _normalise(np.asarray(target) - eyes)
+    right = _normalise(np.cross(forward, np.asarray(up, dtype=float)))
+    camera_up = np.cross(right, forward)
+    poses = np.zeros((len(eyes), 4, 4), np.float32)
+    poses[:, :3, 0] = right
+    poses[:, :3, 1] = camera_up
+    poses[:, :3, 2] = -forward
+    poses[:, :3, 3] = eyes
+    poses[:, 3, 3] = 1.0
+    return poses
+
+
+def cube(centre, half_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (float32 [3] each) of the axis-aligned cube ``centre +- half_size``."""
+    centre = np.asarray(centre, np.float32)
+    return centre - np.float32(half_size), centre + np.float32(half_size)
+
+
+def box_from_cameras(
+    poses: np.ndarray, intrinsics: np.ndarray, width: int, height: int, where: str
+):
+    """A scene box (aabb_min, aabb_max, float32 [3]) for data that gives none.
+
+    When the cameras look at a common point in front of all of them (an
+    object-centric capture), the box is the cube around that point as wide as
+    the median view is at that point's distance (for NeRF-synthetic's
+    cameras: about [-1.45, 1.45]^3). Otherwise the cameras are taken to stand
+    inside the scene, and the box is the cube around their mean position that
+    holds all of them, as nerfstudio's default auto-scaled box does.
+    ``where`` names the data in the error raised when neither works (all
+    cameras at one spot).
+    """
+    focus = focus_point(poses)
+    if focus is None:
+        return _cube_around_cameras(poses[:, :3, 3], where)
+    distance = np.linalg.norm(poses[:, :3, 3] - focus, axis=1)
+    return cube(focus, float(np.median(distance * _tan_half_fov(intrinsics, width, height))))
+
+
+def focus_point(poses: np.ndarray) -> np.ndarray | None:
+    """The point nearest (in least squares) to every camera's optical axis, or
+    None when that point is ill-defined (parallel axes) or not in front of
+    every camera."""
+    origins = poses[:, :3, 3].astype(np.float64)
+    axes = _normalise(-poses[:, :3, 2].astype(np.float64))
+    # [N, 3, 3]: each projects onto the plane normal to one camera's axis
+    projectors = np.eye(3) - axes[:, :, None] * axes[:, None, :]
+    normal_matrix = projectors.sum(axis=0)
+    if np.linalg.cond(normal_matrix) > 1e6:
+        return None
+    point = np.linalg.solve(normal_matrix, np.einsum("nij,nj->i", projectors, origins))
+    in_front = np.einsum("ni,ni->n", point - origins, axes) > 0
+    return point if in_front.all() else None
+
+
+def near_far_for_box(poses: np.ndarray, aabb_min: np.ndarray, aabb_max: np.ndarray):
+    """(near, far): the nearest any camera is to the box (at least 1% of the
+    box diagonal, for cameras inside it) and the farthest any box corner is
+    from a camera."""
+    origins = poses[:, :3, 3]
+    to_box = np.maximum(np.maximum(aabb_min - origins, origins - aabb_max), 0.0)
+    to_far_corner = np.maximum(np.abs(origins - aabb_min), np.abs(origins - aabb_max))
+    floor = NEAR_FLOOR * float(np.linalg.norm(aabb_max - aabb_min))
+    near = max(float(np.linalg.norm(to_box, axis=1).min()), floor)
+    return near, float(np.linalg.norm(to_far_corner, axis=1).max())
+
+
+def _cube_around_cameras(origins: np.ndarray, where: str):
+    centre = origins.mean(axis=0)
+    half_size = float(np.linalg.norm(origins - centre, axis=1).max())
+    if half_size == 0.0:
+        raise DataError(
+            f"{where}: every camera is at the same position and none look at a "
+            "common point: cannot derive a scene box"
+        )
+    return cube(centre, half_size)
+
+
+def _tan_half_fov(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Per camera: tangent of the half-angle from the principal point to the
+    nearest image edge (the narrowest half field of view), float [N]."""
+    fx, fy, cx, cy = intrinsics.T
+    return np.minimum(np.minimum(cx, width - cx) / fx, np.minimum(cy, height - cy) / fy)
+
+
+def _normalise(vectors: np.ndarray) -> np.ndarray:
+    return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)

@@ -1,0 +1,99 @@
+"""The loaded form of every dataset: a :class:`Dataset` of two :class:`Split` s.
+
+Conventions shared by every loader:
+
+- Poses are camera-to-world 4x4 matrices in the Blender/OpenGL convention:
+  the camera looks down its -z axis, +y is up in the image, +x is right.
+- Pixel (row i, column j) covers the square [j, j+1) x [i, i+1) of the image
+  plane; its centre is (j + 0.5, i + 0.5). The camera-frame direction through
+  image point (u, v) is ((u - cx) / fx, -(v - cy) / fy, -1). Under this
+  convention an area downscale by K divides fx, fy, cx and cy by exactly K.
+- Colours are display (sRGB-encoded) values in [0, 1], already composited
+  onto :attr:`Dataset.background`; ``alpha`` keeps the coverage so that a
+  trainer can composite onto another colour (``rgb + (1 - alpha) * (new -
+  background)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import DataError
+
+OWN_TEST_SPLIT = "own test split"
+EVERY_8TH_HELD_OUT = "every 8th view held out"
+HOLDOUT_STRIDE = 8
+
+
+@dataclass
+class Split:
+    """The views of one split, all of the same size."""
+
+    images: np.ndarray  # float32 [N, H, W, 3] in [0, 1], composited onto the background
+    alpha: np.ndarray | None  # float32 [N, H, W] in [0, 1]; None when no image had alpha
+    poses: np.ndarray  # float32 [N, 4, 4] camera-to-world, OpenGL convention
+    intrinsics: np.ndarray  # float32 [N, 4] (fx, fy, cx, cy) in pixels
+    names: list[str]  # one per view: the image file as the dataset names it, or "view_007"
+
+    @property
+    def num_views(self) -> int:
+        return self.images.shape[0]
+
+    @property
+    def height(self) -> int:
+        return self.images.shape[1]
+
+    @property
+    def width(self) -> int:
+        return self.images.shape[2]
+
+    def select(self, indices: np.ndarray) -> Split:
+        """The views at ``indices`` (int [M]), in that order."""
+        return Split(
+            images=self.images[indices],
+            alpha=None if self.alpha is None else self.alpha[indices],
+            poses=self.poses[indices],
+            intrinsics=self.intrinsics[indices],
+            names=[self.names[i] for i in indices],
+        )
+
+
+@dataclass
+class Dataset:
+    """A scene ready for training: its splits, its box and its camera range."""
+
+    name: str  # e.g. "lego", "builtin"
+    source: str  # the path it was loaded from, or "built-in scene (seed 0)"
+    train: Split
+    test: Split
+    split_rule: str  # OWN_TEST_SPLIT or EVERY_8TH_HELD_OUT, for the training log
+    aabb_min: np.ndarray  # float32 [3], scene box corner in world units
+    aabb_max: np.ndarray  # float32 [3]
+    near: float  # no ray needs samples closer to its camera than this
+    far: float  # nor farther than this
+    background: np.ndarray  # float32 [3], the colour the images were composited onto
+
+    @property
+    def height(self) -> int:
+        """H of every image, in both splits (the loaders check this)."""
+        return self.train.height
+
+    @property
+    def width(self) -> int:
+        """W of every image, in both splits."""
+        return self.train.width
+
+
+def holdout_indices(num_views: int, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Training and held-out view indices (int64 [M]) when a dataset has no
+    test split of its own: every 8th view (0, 8, 16, ...) is held out.
+    ``where`` names the data in the error raised for fewer than two views."""
+    if num_views < 2:
+        raise DataError(
+            f"{where}: {num_views} view(s): at least 2 are needed to hold one out for testing"
+        )
+    index = np.arange(num_views)
+    held_out = index % HOLDOUT_STRIDE == 0
+    return index[~held_out], index[held_out]

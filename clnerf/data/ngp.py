@@ -1,0 +1,79 @@
+"""instant-ngp and nerfstudio: one ``transforms.json`` for all views.
+
+Both use the Blender/OpenGL camera convention and the frame layout parsed in
+:mod:`clnerf.data.transforms` (intrinsics per frame or at the top level).
+Every 8th view is held out for testing.
+
+The scene box: a file written for instant-ngp (one with ``aabb_scale``,
+``scale`` or ``offset``) gets the box instant-ngp itself would use, the cube
+``0.5 +- aabb_scale / 2`` of its unit space mapped back into the file's world
+coordinates; a nerfstudio file gets a box derived from its cameras
+(:func:`clnerf.data.cameras.box_from_cameras`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DataError
+from .cameras import box_from_cameras, cube, near_far_for_box
+from .dataset import EVERY_8TH_HELD_OUT, Dataset
+from .transforms import hold_out, load_train_test, number, positive_number, read_frames, read_json
+
+TRANSFORMS_FILE = "transforms.json"
+NGP_FIELDS = ("aabb_scale", "scale", "offset")
+NGP_DEFAULT_SCALE = 0.33  # instant-ngp's defaults for the world-to-unit-cube map
+NGP_DEFAULT_OFFSET = (0.5, 0.5, 0.5)
+
+
+def load_ngp(
+    path: Path, downscale: int, background, allow_outside: bool, progress: bool
+) -> Dataset:
+    """The instant-ngp / nerfstudio dataset described by the file ``path``."""
+    document = read_json(path)
+    train, test = hold_out(read_frames(path, document, allow_outside), str(path))
+    name = path.parent.name
+    train_split, test_split = load_train_test(train, test, downscale, background, name, progress)
+    poses = np.concatenate([train_split.poses, test_split.poses])
+    if any(field in document for field in NGP_FIELDS):
+        aabb_min, aabb_max = ngp_box(path, document)
+    else:
+        intrinsics = np.concatenate([train_split.intrinsics, test_split.intrinsics])
+        aabb_min, aabb_max = box_from_cameras(
+            poses, intrinsics, train_split.width, train_split.height, str(path)
+        )
+    near, far = near_far_for_box(poses, aabb_min, aabb_max)
+    return Dataset(
+        name=name,
+        source=str(path),
+        train=train_split,
+        test=test_split,
+        split_rule=EVERY_8TH_HELD_OUT,
+        aabb_min=aabb_min,
+        aabb_max=aabb_max,
+        near=near,
+        far=far,
+        background=np.asarray(background, np.float32),
+    )
+
+
+def ngp_box(path: Path, document: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The scene box (aabb_min, aabb_max, float32 [3]) instant-ngp uses for
+    ``document``, in its world coordinates.
+
+    instant-ngp maps a world point (x, y, z) to (y, z, x) * scale + offset
+    and bounds the scene by the cube 0.5 +- aabb_scale / 2 in that space.
+    """
+    aabb_scale = positive_number(document.get("aabb_scale", 1), f"{path}: aabb_scale")
+    scale = positive_number(document.get("scale", NGP_DEFAULT_SCALE), f"{path}: scale")
+    offset = _vector3(document.get("offset", NGP_DEFAULT_OFFSET), f"{path}: offset")
+    centre = (0.5 - offset[[2, 0, 1]]) / scale  # undo the axis cycle and the offset
+    return cube(centre, 0.5 * aabb_scale / scale)
+
+
+def _vector3(value, where: str) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise DataError(f"{where}: expected a list of 3 numbers, got {value!r}")
+    return np.array([number(item, where) for item in value])
