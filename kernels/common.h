@@ -30,3 +30,55 @@ typedef CLNERF_CAT(REAL, 16) real16;
  * N is padded to a multiple of 16; padded samples hold zeros. */
 #define BLOCK 16
 #define BLOCKED_INDEX(n, f, F) ((((n) / BLOCK) * (F) + (f)) * BLOCK + (n) % BLOCK)
+
+/* ---- Counter-based RNG: Philox4x32-10 (Salmon et al., SC'11; Random123) ----
+ * philox4x32_10(counter, key) is a keyed bijection of a 128-bit counter, so a
+ * random number is a pure function of (key, counter): work-items draw
+ * independent numbers with no state and no host upload. Callers key it with
+ * the run's seed (two 32-bit words) and put (element index, ..., step,
+ * stream) in the counter, where each caller takes its own stream id below so
+ * that no two callers ever share a counter. clnerf.reference.philox4x32_10 is
+ * the same function in torch, checked against Random123's known answers. */
+#define PHILOX_M0 0xD2511F53u
+#define PHILOX_M1 0xCD9E8D57u
+#define PHILOX_W0 0x9E3779B9u
+#define PHILOX_W1 0xBB67AE85u
+
+#define PHILOX_STREAM_PIXEL_PICK 1u    /* rays.cl: training pixel picks */
+#define PHILOX_STREAM_SAMPLE_JITTER 2u /* sampling.cl: stratified jitter */
+
+/* Ten rounds of: (c0, c1, c2, c3) <- (hi(M1 c2) ^ c1 ^ k0, lo(M1 c2),
+ * hi(M0 c0) ^ c3 ^ k1, lo(M0 c0)) with (k0, k1) += (W0, W1) after each,
+ * hi/lo the words of a 64-bit product. Kept in scalar words: the same rounds
+ * on a uint4 ran 2-3x slower on PoCL (its vectorizer gives up on them). */
+inline uint4 philox4x32_10(uint4 counter, uint2 key)
+{
+    uint c0 = counter.x, c1 = counter.y, c2 = counter.z, c3 = counter.w;
+    uint k0 = key.x, k1 = key.y;
+    for (int round = 0; round < 10; ++round) {
+        const ulong p0 = (ulong)PHILOX_M0 * c0, p1 = (ulong)PHILOX_M1 * c2;
+        c0 = (uint)(p1 >> 32) ^ c1 ^ k0;
+        c1 = (uint)p1;
+        c2 = (uint)(p0 >> 32) ^ c3 ^ k1;
+        c3 = (uint)p0;
+        k0 += PHILOX_W0;
+        k1 += PHILOX_W1;
+    }
+    return (uint4)(c0, c1, c2, c3);
+}
+
+/* Uniform real in [0, 1) from the top 24 bits of a word: (bits >> 8) 2^-24,
+ * exact in float and double, so both precisions draw the same numbers. */
+inline real philox_uniform(uint bits)
+{
+    return (real)(bits >> 8) * (real)0x1p-24;
+}
+
+/* Uniform integer in [0, n) from two words read as w = hi 2^32 + lo:
+ * floor(w n / 2^64), computed exactly (bias below n / 2^64). */
+inline uint philox_below(uint2 bits, uint n)
+{
+    const ulong hi = (ulong)bits.y * n, lo = ((ulong)bits.x * n) >> 32;
+    return (uint)((hi + lo) >> 32);
+}
+/* ---- end of Philox4x32-10 ---- */

@@ -1,0 +1,138 @@
+"""Rays stage: training pixel picks, their target colours, camera rays, and
+clipping to the scene box (``kernels/rays.cl``).
+
+Cameras follow the Blender/OpenGL convention (looking down -z, x right, y up,
+image rows downward). A pixel is addressed by an image index and a pixel index
+``v * width + u`` within that image; the ray of pixel (u, v) passes through its
+centre::
+
+    d_cam = ((u + 1/2 - cx) / fx, -(v + 1/2 - cy) / fy, -1)
+    d = R d_cam / |R d_cam|,  o = t,   cam_to_world = [[R, t], [0, 1]]
+
+Every method only enqueues work and accepts preallocated outputs (``out=``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyopencl.cltypes as cltypes
+
+from .buffers import output
+from .stage import Stage
+
+LOCAL_SIZE = 64  # work-group size of every kernel here (fixed: no recompiles)
+
+
+def philox_key(seed: int):
+    """The Philox key (two 32-bit words, low word first) of a 64-bit seed."""
+    seed = int(seed) & 0xFFFF_FFFF_FFFF_FFFF
+    return cltypes.make_uint2(seed & 0xFFFF_FFFF, seed >> 32)
+
+
+def real3(values, real: str):
+    """A ``real3`` kernel argument from three numbers."""
+    make = cltypes.make_double3 if real == "double" else cltypes.make_float3
+    return make(*(float(v) for v in values))
+
+
+def check_int32(**arrays):
+    """Raise TypeError unless every named index array is int32."""
+    for name, arr in arrays.items():
+        if arr.dtype != np.int32:
+            raise TypeError(f"{name} has dtype {arr.dtype}, expected int32")
+
+
+class Rays(Stage):
+    """Kernels of ``rays.cl``; see the module docstring for the camera model."""
+
+    kernel_file = "rays.cl"
+
+    def pick_pixels(self, n_rays: int, n_images: int, pixels_per_image: int,
+                    seed: int, step: int, out=None):
+        """Uniform random training pixels for one step, drawn on the device.
+
+        Ray r reads Philox4x32-10 keyed by ``seed`` at counter
+        (r, 0, step, stream): the same (seed, step) always gives the same
+        picks. The flat index ``image * pixels_per_image + pixel`` is uniform
+        over all pixels (at most 2^31 - 1 of them).
+
+        Returns (image_index, pixel_index), int32 [R] each.
+        """
+        if n_images * pixels_per_image >= 2**31:
+            raise ValueError("pick_pixels: more than 2^31 - 1 pixels in all")
+        image_index, pixel_index = out or (None, None)
+        # image_index, pixel_index: int32 [R]
+        image_index = output(self.rt, image_index, (n_rays,), np.int32, "image_index")
+        pixel_index = output(self.rt, pixel_index, (n_rays,), np.int32, "pixel_index")
+        self.rt.launch(self.kernel("pick_pixels"), n_rays, LOCAL_SIZE,
+                       np.int32(n_rays), np.uint32(n_images),
+                       np.uint32(pixels_per_image), philox_key(seed),
+                       np.uint32(step), image_index, pixel_index)
+        return image_index, pixel_index
+
+    def gather_rgb(self, images, image_index, pixel_index, out=None):
+        """rgb[r] = images[image_index[r], pixel_index[r]].
+
+        images: real [N_img, H, W, 3]; image_index, pixel_index: int32 [R].
+        Returns rgb: real [R, 3].
+        """
+        self.check_dtype(images=images)
+        check_int32(image_index=image_index, pixel_index=pixel_index)
+        n_rays = image_index.shape[0]
+        pixels_per_image = images.shape[1] * images.shape[2]
+        # rgb: real [R, 3]
+        rgb = output(self.rt, out, (n_rays, 3), self.dtype, "rgb")
+        self.rt.launch(self.kernel("gather_rgb"), n_rays, LOCAL_SIZE,
+                       np.int32(n_rays), np.int32(pixels_per_image),
+                       image_index, pixel_index, images, rgb)
+        return rgb
+
+    def from_pixels(self, image_index, pixel_index, cam_to_world, intrinsics,
+                    width: int, out=None):
+        """Origins and unit directions of the rays through the given pixels.
+
+        image_index, pixel_index: int32 [R]; cam_to_world: real [N_img, 4, 4];
+        intrinsics: real [N_img, 4] (fx, fy, cx, cy).
+        Returns (origins, directions), real [R, 3] each.
+        """
+        self.check_dtype(cam_to_world=cam_to_world, intrinsics=intrinsics)
+        check_int32(image_index=image_index, pixel_index=pixel_index)
+        n_rays = image_index.shape[0]
+        origins, directions = out or (None, None)
+        # origins, directions: real [R, 3]
+        origins = output(self.rt, origins, (n_rays, 3), self.dtype, "origins")
+        directions = output(self.rt, directions, (n_rays, 3), self.dtype, "directions")
+        self.rt.launch(self.kernel("rays_from_pixels"), n_rays, LOCAL_SIZE,
+                       np.int32(n_rays), np.int32(width), image_index,
+                       pixel_index, cam_to_world, intrinsics, origins, directions)
+        return origins, directions
+
+    def clip_to_box(self, origins, directions, aabb, near: float, far: float,
+                    out=None):
+        """Parameter interval of each ray inside the box, within [near, far].
+
+        Slab method, per axis a: the ray is in the slab for t between
+        (lo_a - o_a) / d_a and (hi_a - o_a) / d_a (all t, or none, when
+        d_a = 0). With entry the largest lower and exit the smallest upper
+        bound::
+
+            t_near = clamp(entry, near, far)
+            t_far  = max(t_near, clamp(exit, near, far))
+
+        so t_near == t_far exactly when the ray misses the box in [near, far];
+        a ray starting inside the box gets t_near = near.
+
+        origins, directions: real [R, 3]; aabb: (xmin, ymin, zmin, xmax, ymax,
+        zmax). Returns (t_near, t_far), real [R] each.
+        """
+        self.check_dtype(origins=origins, directions=directions)
+        n_rays = origins.shape[0]
+        t_near, t_far = out or (None, None)
+        # t_near, t_far: real [R]
+        t_near = output(self.rt, t_near, (n_rays,), self.dtype, "t_near")
+        t_far = output(self.rt, t_far, (n_rays,), self.dtype, "t_far")
+        self.rt.launch(self.kernel("clip_to_box"), n_rays, LOCAL_SIZE,
+                       np.int32(n_rays), origins, directions,
+                       real3(aabb[:3], self.real), real3(aabb[3:], self.real),
+                       self.dtype.type(near), self.dtype.type(far), t_near, t_far)
+        return t_near, t_far

@@ -1,0 +1,153 @@
+"""Sampling stage: stratified samples along clipped rays, packed per ray
+(``kernels/sampling.cl``).
+
+The samples of ray r are entries ``start_r .. start_r + count_r - 1`` of the
+per-sample arrays, ``packed_info[r] = (start_r, count_r)`` (the nerfacc
+convention). A ray that hits the box (t_far > t_near) gets n samples, the
+intervals between the n + 1 edges::
+
+    e_0 = t_near,  e_n = t_far,
+    e_k = t_near + (k + offset_k) w,   w = (t_far - t_near) / n,
+
+with offset_k = 0 for evaluation (uniform midpoint grid) and, for training,
+offset_k uniform in [-1/2, 1/2) from Philox4x32-10 keyed by the seed at
+counter (k, ray, step, stream). The intervals tile [t_near, t_far] exactly
+and sample i's midpoint stays in its stratum [t_near + i w, t_near + (i+1) w].
+A ray that misses gets no samples.
+
+Packing (counts -> exclusive scan -> write) runs on the device; the total S
+lands in an int32 [1] device buffer that the host may read once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pyopencl.array as cla
+
+from .blocked import BLOCK, n_blocks
+from .buffers import output
+from .rays import philox_key, real3
+from .stage import Stage
+
+LOCAL_SIZE = 64   # work-group size of the element-wise kernels
+SCAN_GROUP = 128  # work-group size of the scan kernels (a build define)
+
+
+@dataclass
+class PackedSamples:
+    """Samples packed per ray; the first ``total[0]`` entries are written."""
+
+    packed_info: cla.Array  # int32 [R, 2] (start, count)
+    t_starts: cla.Array     # real [C], C >= S the capacity
+    t_ends: cla.Array       # real [C]
+    ray_indices: cla.Array  # int32 [C]
+    total: cla.Array        # int32 [1]: S = sum of the counts
+
+    @classmethod
+    def empty(cls, rt, n_rays: int, capacity: int, dtype) -> "PackedSamples":
+        return cls(rt.empty((n_rays, 2), np.int32), rt.empty(capacity, dtype),
+                   rt.empty(capacity, dtype), rt.empty(capacity, np.int32),
+                   rt.empty(1, np.int32))
+
+
+class Sampler(Stage):
+    """Kernels of ``sampling.cl``: packing scan, stratified samples, points."""
+
+    kernel_file = "sampling.cl"
+
+    def __init__(self, rt=None, dtype="float", source=None):
+        super().__init__(rt, dtype, source, SCAN_GROUP=SCAN_GROUP)
+        self._block_totals = self._block_starts = None  # int32 [>= n_blocks], grown on demand
+
+    def stratified(self, t_near, t_far, n_samples: int, seed: int = 0,
+                   step: int = 0, jitter: bool = True, out=None) -> PackedSamples:
+        """n_samples stratified samples per hitting ray (see the module doc).
+
+        t_near, t_far: real [R] from :meth:`Rays.clip_to_box`; ``out``: a
+        :class:`PackedSamples` of capacity >= R * n_samples to reuse.
+        """
+        self.check_dtype(t_near=t_near, t_far=t_far)
+        n_rays = t_near.shape[0]
+        if n_samples < 1 or n_rays * (n_samples + 1) >= 2**31:
+            raise ValueError(f"stratified: need 1 <= n_samples and R (n_samples + 1) < 2^31, "
+                             f"got R={n_rays}, n_samples={n_samples}")
+        capacity = n_rays * n_samples
+        samples = out or PackedSamples.empty(self.rt, n_rays, capacity, self.dtype)
+        if samples.packed_info.shape != (n_rays, 2) or samples.t_starts.shape[0] < capacity:
+            raise ValueError(f"stratified: out needs packed_info [{n_rays}, 2] and "
+                             f"capacity >= {capacity}")
+        self.rt.launch(self.kernel("stratified_counts"), n_rays, LOCAL_SIZE,
+                       np.int32(n_rays), np.int32(n_samples), t_near, t_far,
+                       samples.packed_info)
+        self.pack(samples.packed_info, samples.total)
+        edges = n_rays * (n_samples + 1)  # one work-item per (ray, edge)
+        self.rt.launch(self.kernel("stratified_samples"), edges, LOCAL_SIZE,
+                       np.int32(n_rays), np.int32(n_samples), np.int32(jitter),
+                       philox_key(seed), np.uint32(step), t_near, t_far,
+                       samples.packed_info, samples.t_starts, samples.t_ends,
+                       samples.ray_indices)
+        return samples
+
+    def pack(self, packed_info, total):
+        """Fill the start column of packed_info from its count column.
+
+        start_r = sum_{q < r} count_q (exclusive scan) and total[0] = sum_r
+        count_r, by a two-level work-group scan (block sums, one work-group
+        scanning them, block offsets added back).
+        packed_info: int32 [R, 2] (start, count); total: int32 [1].
+        """
+        n_rays = packed_info.shape[0]
+        blocks = -(-n_rays // SCAN_GROUP)
+        block_totals, block_starts = self._scan_workspace(blocks)
+        self.rt.launch(self.kernel("scan_block_totals"), n_rays, SCAN_GROUP,
+                       np.int32(n_rays), packed_info, block_totals)
+        self.rt.launch(self.kernel("scan_block_starts"), SCAN_GROUP, SCAN_GROUP,
+                       np.int32(blocks), block_totals, block_starts, total)
+        self.rt.launch(self.kernel("scan_write_starts"), n_rays, SCAN_GROUP,
+                       np.int32(n_rays), block_starts, packed_info)
+
+    def _scan_workspace(self, blocks: int):
+        """Two int32 [>= blocks] buffers (block totals, block starts), kept
+        between calls so that a training step allocates nothing."""
+        if self._block_totals is None or self._block_totals.shape[0] < blocks:
+            self._block_totals = self.rt.empty(max(blocks, 1), np.int32)
+            self._block_starts = self.rt.empty(max(blocks, 1), np.int32)
+        return self._block_totals, self._block_starts
+
+    def points(self, samples: PackedSamples, origins, directions, aabb=None,
+               out=None):
+        """Midpoint positions and directions of the samples, blocked.
+
+        x_s = o_r + d_r (t_start_s + t_end_s) / 2 for r = ray_indices[s],
+        mapped by the box ``aabb`` = (xmin, ymin, zmin, xmax, ymax, zmax) to
+        [-1, 1]^3 as (x - centre) * 2 / (max - min), or left in world
+        coordinates when aabb is None. Slots past total[0] hold zeros.
+        origins, directions: real [R, 3]. Returns (positions, directions),
+        real [NB, 3, 16] each, NB = ceil(capacity / 16).
+        """
+        self.check_dtype(origins=origins, directions=directions)
+        padded = n_blocks(samples.t_starts.shape[0]) * BLOCK
+        centre, scale = box_to_unit_cube(aabb)
+        positions, sample_directions = out or (None, None)
+        # positions, sample_directions: real [NB, 3, 16]
+        shape = (padded // BLOCK, 3, BLOCK)
+        positions = output(self.rt, positions, shape, self.dtype, "positions")
+        sample_directions = output(self.rt, sample_directions, shape, self.dtype,
+                                   "sample_directions")
+        self.rt.launch(self.kernel("sample_points"), padded, LOCAL_SIZE,
+                       np.int32(padded), samples.total, samples.t_starts,
+                       samples.t_ends, samples.ray_indices, origins, directions,
+                       real3(centre, self.real), real3(scale, self.real),
+                       positions, sample_directions)
+        return positions, sample_directions
+
+
+def box_to_unit_cube(aabb):
+    """(centre, scale) of the affine map (x - centre) * scale taking the box
+    to [-1, 1]^3; the identity (0, 1) for aabb None."""
+    if aabb is None:
+        return np.zeros(3), np.ones(3)
+    lo, hi = np.asarray(aabb[:3], float), np.asarray(aabb[3:], float)
+    return (lo + hi) / 2, 2 / (hi - lo)

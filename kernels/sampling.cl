@@ -1,0 +1,191 @@
+/* sampling.cl: stratified samples along clipped rays, packed per ray.
+ *
+ * Packed layout (the nerfacc convention): the samples of ray r are
+ * s = start_r .. start_r + count_r - 1 of the per-sample arrays, with
+ * packed_info[r] = (start_r, count_r) and start the exclusive prefix sum of
+ * count. Packing is count -> scan -> write, all on the device:
+ *   stratified_counts        count column of packed_info;
+ *   scan_block_totals        per work-group sums of the counts;
+ *   scan_block_starts        one work-group scans those sums chunk by chunk
+ *                            and writes the total S;
+ *   scan_write_starts        each work-group scans its counts again, offset
+ *                            by its block start;
+ *   stratified_samples       the intervals [t_start, t_end] and ray indices;
+ *   sample_points            positions and directions in the blocked layout.
+ * The scan kernels run with local size SCAN_GROUP (a build define).
+ */
+
+/* Inclusive prefix sum of value over the work-group (Hillis-Steele in local
+ * memory, log2(SCAN_GROUP) steps). Every work-item of the group must call it;
+ * the caller puts a barrier between two calls on the same scratch. */
+inline int group_inclusive_sum(int value, __local int* scratch)
+{
+    const int lid = get_local_id(0);
+    scratch[lid] = value;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    for (int offset = 1; offset < SCAN_GROUP; offset *= 2) {
+        const int left = lid >= offset ? scratch[lid - offset] : 0;
+        barrier(CLK_LOCAL_MEM_FENCE);
+        scratch[lid] += left;
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    return scratch[lid];
+}
+
+/* block_totals[g] = sum of the counts of work-group g.
+ * packed_info: int32 [R, 2] (start, count), count read; block_totals: int32
+ * [ceil(R / SCAN_GROUP)]. */
+__kernel void scan_block_totals(const int n_rays,
+                                __global const int* packed_info,
+                                __global int* block_totals)
+{
+    __local int scratch[SCAN_GROUP];
+    const int ray = get_global_id(0);
+    const int count = ray < n_rays ? packed_info[2 * ray + 1] : 0;
+    const int sum = group_inclusive_sum(count, scratch);
+    if (get_local_id(0) == SCAN_GROUP - 1)
+        block_totals[get_group_id(0)] = sum;
+}
+
+/* Exclusive prefix sum of the block totals, by one work-group walking them in
+ * chunks of SCAN_GROUP with a running carry; total[0] = sum of all counts.
+ * block_totals, block_starts: int32 [n_blocks]; total: int32 [1]. */
+__kernel void scan_block_starts(const int n_blocks,
+                                __global const int* block_totals,
+                                __global int* block_starts,
+                                __global int* total)
+{
+    __local int scratch[SCAN_GROUP];
+    const int lid = get_local_id(0);
+    int carry = 0;
+    for (int chunk = 0; chunk < n_blocks; chunk += SCAN_GROUP) {
+        const int block = chunk + lid;
+        const int value = block < n_blocks ? block_totals[block] : 0;
+        const int inclusive = group_inclusive_sum(value, scratch);
+        if (block < n_blocks)
+            block_starts[block] = carry + inclusive - value;
+        carry += scratch[SCAN_GROUP - 1];
+        barrier(CLK_LOCAL_MEM_FENCE);
+    }
+    if (lid == 0)
+        total[0] = carry;
+}
+
+/* start_r = block_starts[group] + exclusive sum of the counts before r in its
+ * group. packed_info: int32 [R, 2] (start, count), start written. */
+__kernel void scan_write_starts(const int n_rays,
+                                __global const int* block_starts,
+                                __global int* packed_info)
+{
+    __local int scratch[SCAN_GROUP];
+    const int ray = get_global_id(0);
+    const int count = ray < n_rays ? packed_info[2 * ray + 1] : 0;
+    const int inclusive = group_inclusive_sum(count, scratch);
+    if (ray < n_rays)
+        packed_info[2 * ray] = block_starts[get_group_id(0)] + inclusive - count;
+}
+
+/* count_r = n_samples if the ray hits the box (t_far > t_near), else 0.
+ * t_near, t_far: real [R]; packed_info: int32 [R, 2], count written. */
+__kernel void stratified_counts(const int n_rays, const int n_samples,
+                                __global const real* t_near,
+                                __global const real* t_far,
+                                __global int* packed_info)
+{
+    const int ray = get_global_id(0);
+    if (ray >= n_rays)
+        return;
+    packed_info[2 * ray + 1] = t_far[ray] > t_near[ray] ? n_samples : 0;
+}
+
+/* Edge k of the n intervals that tile [near, far], in units of the stratum
+ * width w = (far - near) / n: edge 0 is near, edge n is far, and inner edge k
+ * sits at near + (k + offset) w with offset in [-1/2, 1/2) (0 without
+ * jitter, which gives the uniform midpoint grid). */
+inline real interval_edge(int k, int n, real near, real far, real offset)
+{
+    if (k == 0)
+        return near;
+    if (k == n)
+        return far;
+    return near + ((real)k + offset) * ((far - near) / (real)n);
+}
+
+/* Jitter offset of inner edge k of a ray: uniform in [-1/2, 1/2), from the
+ * Philox draw keyed by the seed at counter (k, ray, step, stream). */
+inline real edge_offset(int k, int ray, uint2 key, uint step)
+{
+    const uint4 bits = philox4x32_10(
+        (uint4)(k, ray, step, PHILOX_STREAM_SAMPLE_JITTER), key);
+    return philox_uniform(bits.x) - (real)0.5;
+}
+
+/* Sample i of ray r is the interval [edge i, edge i + 1]: consecutive samples
+ * share an edge, so the intervals tile [t_near, t_far] exactly, and each
+ * sample's midpoint lies in its stratum [near + i w, near + (i + 1) w].
+ * One work-item per (ray, edge k), k = 0 .. n_samples: edge k starts sample
+ * k and ends sample k - 1 (one Philox draw per edge). Rays with count 0 are
+ * idle. t_near, t_far: real [R]; packed_info: int32 [R, 2] (start, count);
+ * t_starts, t_ends: real [S]; ray_indices: int32 [S]. */
+__kernel void stratified_samples(const int n_rays, const int n_samples,
+                                 const int jitter, const uint2 key,
+                                 const uint step,
+                                 __global const real* restrict t_near,
+                                 __global const real* restrict t_far,
+                                 __global const int* restrict packed_info,
+                                 __global real* restrict t_starts,
+                                 __global real* restrict t_ends,
+                                 __global int* restrict ray_indices)
+{
+    const int n_edges = n_samples + 1;
+    const int slot = get_global_id(0);
+    if (slot >= n_rays * n_edges)
+        return;
+    const int ray = slot / n_edges, k = slot % n_edges;
+    const int2 packed = vload2(ray, packed_info);
+    if (packed.s1 == 0)
+        return;
+    const real offset = jitter ? edge_offset(k, ray, key, step) : 0;
+    const real edge = interval_edge(k, n_samples, t_near[ray], t_far[ray], offset);
+    const int s = packed.s0 + k;
+    if (k < n_samples) {
+        t_starts[s] = edge;
+        ray_indices[s] = ray;
+    }
+    if (k > 0)
+        t_ends[s - 1] = edge;
+}
+
+/* Sample positions at interval midpoints, mapped by the box to [-1, 1]:
+ *   x_s = (o_r + d_r (t_start_s + t_end_s) / 2 - centre) * scale,
+ * (centre = 0, scale = 1 for world coordinates) and directions d_s = d_r,
+ * for s < total[0]; zeros for the rest of the n_padded blocked slots.
+ * t_starts, t_ends: real [S]; ray_indices: int32 [S]; origins, directions:
+ * real [R, 3]; positions, sample_directions: real [NB, 3, 16]. */
+__kernel void sample_points(const int n_padded, __global const int* total,
+                            __global const real* t_starts,
+                            __global const real* t_ends,
+                            __global const int* ray_indices,
+                            __global const real* origins,
+                            __global const real* directions,
+                            const real3 centre, const real3 scale,
+                            __global real* positions,
+                            __global real* sample_directions)
+{
+    const int s = get_global_id(0);
+    if (s >= n_padded)
+        return;
+    real3 x = 0, d = 0;
+    if (s < total[0]) {
+        const int ray = ray_indices[s];
+        const real t = (t_starts[s] + t_ends[s]) * (real)0.5;
+        d = vload3(ray, directions);
+        x = (vload3(ray, origins) + d * t - centre) * scale;
+    }
+    positions[BLOCKED_INDEX(s, 0, 3)] = x.x;
+    positions[BLOCKED_INDEX(s, 1, 3)] = x.y;
+    positions[BLOCKED_INDEX(s, 2, 3)] = x.z;
+    sample_directions[BLOCKED_INDEX(s, 0, 3)] = d.x;
+    sample_directions[BLOCKED_INDEX(s, 1, 3)] = d.y;
+    sample_directions[BLOCKED_INDEX(s, 2, 3)] = d.z;
+}
