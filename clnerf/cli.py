@@ -3,9 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
+from pathlib import Path
 
-from .errors import ClnerfError
+import numpy as np
+
+from .errors import ClnerfError, DataError, UsageError
+
+DEFAULT_MINUTES = 1.0
 
 
 def cmd_devices(args) -> int:
@@ -26,6 +33,191 @@ def cmd_devices(args) -> int:
     return 0
 
 
+def positive_float(text: str) -> float:
+    value = _number(text, float)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    value = _number(text, int)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}")
+    return value
+
+
+def _number(text: str, kind):
+    try:
+        value = kind(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, "
+                                         f"got {text!r}") from None
+    if kind is float and not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
+    return value
+
+
+def background_colour(text: str) -> tuple:
+    named = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
+    if text in named:
+        return named[text]
+    try:
+        rgb = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        rgb = ()
+    if len(rgb) != 3 or not all(0 <= v <= 1 for v in rgb):
+        raise argparse.ArgumentTypeError(
+            f"expected white, black or R,G,B with each in [0, 1], got {text!r}")
+    return rgb
+
+
+def cmd_train(args) -> int:
+    """Train a radiance field; see `clnerf train --help`."""
+    from .data import load_dataset
+    from .runtime import Runtime
+    from .training import RunOptions, Run, read_run_checkpoint, train_config_from
+    from .trainer import TrainConfig
+
+    resume = None
+    if args.resume:
+        resume = read_run_checkpoint(Path(args.resume) / "checkpoint.npz")
+        config = train_config_from(resume["run"], resume["path"])
+        data = resume["run"]["data"]
+        data_path = args.data or data["path"]
+        downscale, background = data["downscale"], tuple(data["background"])
+        out = Path(args.out or args.resume)
+    else:
+        if not args.out:
+            raise UsageError("train: --out DIR is required (or --resume DIR)")
+        out = Path(args.out)
+        if (out / "checkpoint.npz").exists() or (out / "metrics.jsonl").exists():
+            if not args.force:
+                raise UsageError(f"{out} already holds a run: pass --force to overwrite it "
+                                 "or --resume to continue it")
+            for name in ("checkpoint.npz", "metrics.jsonl", "psnr_vs_time.png", "config.json"):
+                (out / name).unlink(missing_ok=True)
+        config = TrainConfig(model=args.model, seed=args.seed)
+        for key in ("batch_rays", "n_samples", "lr"):
+            if getattr(args, key) is not None:
+                setattr(config, key, getattr(args, key))
+        data_path, downscale, background = args.data, args.downscale, args.background
+    dataset = load_dataset(data_path, downscale, background,
+                           allow_outside=args.allow_outside, seed=args.seed,
+                           progress=not args.quiet)
+    rt = Runtime(args.device)
+    data_info = {"path": None if data_path is None else str(Path(data_path).resolve()),
+                 "name": dataset.name, "downscale": downscale,
+                 "background": [float(v) for v in background], "split_rule": dataset.split_rule}
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    log(f"clnerf: {dataset.name} ({dataset.source}): {dataset.train.num_views} training and "
+        f"{dataset.test.num_views} held-out views ({dataset.split_rule}), "
+        f"{dataset.height}x{dataset.width}")
+    log(f"clnerf: model {config.model} on {rt.device.name.strip()}, writing {out}")
+    run = Run(rt, dataset, config, out, data_info, resume)
+    (out / "config.json").write_text(json.dumps(run.run_record(), indent=2) + "\n")
+    minutes, steps = args.minutes, args.steps
+    if minutes is None and steps is None:
+        minutes = DEFAULT_MINUTES
+    final = run.train(RunOptions(minutes=minutes, steps=steps,
+                                 checkpoint_every_s=args.checkpoint_every,
+                                 progress=not args.quiet))
+    steps_done = run.trainer.step_count
+    print(json.dumps({"step": steps_done, "train_seconds": round(run.train_seconds, 2),
+                      "steps_per_s": round(steps_done / max(run.train_seconds, 1e-9), 2),
+                      "test_psnr": round(final["psnr"], 3), "test_ssim": round(final["ssim"], 4),
+                      "interrupted": final["interrupted"], "out": str(out)}))
+    return 130 if final["interrupted"] else 0
+
+
+def _checkpoint_renderer(args):
+    from .renderer import Renderer, SceneBounds
+    from .runtime import Runtime
+    from .training import field_from_checkpoint, read_run_checkpoint
+
+    path = Path(args.checkpoint)
+    checkpoint = read_run_checkpoint(path / "checkpoint.npz" if path.is_dir() else path)
+    rt = Runtime(args.device)
+    field, config, run = field_from_checkpoint(rt, checkpoint)
+    scene = run["scene"]
+    bounds = SceneBounds(tuple(scene["aabb"]), scene["near"], scene["far"])
+    renderer = Renderer(rt, np.dtype(config.dtype), field, bounds, config.n_samples)
+    return renderer, run
+
+
+def cmd_eval(args) -> int:
+    """PSNR (and SSIM) of a checkpoint on a dataset split, as one JSON line."""
+    from .data import load_dataset
+    from .metrics import psnr, ssim
+    from .renderer import render_image
+
+    renderer, run = _checkpoint_renderer(args)
+    scene, data = run["scene"], run["data"]
+    dataset = load_dataset(args.data, data["downscale"], tuple(scene["background"]),
+                           allow_outside=args.allow_outside, progress=False)
+    if (dataset.height, dataset.width) != (scene["height"], scene["width"]):
+        factor = data["downscale"] * dataset.height / scene["height"]
+        if factor != int(factor) or dataset.width * data["downscale"] != factor * scene["width"]:
+            raise DataError(f"{args.data}: images are {dataset.height}x{dataset.width} at "
+                            f"downscale {data['downscale']}, the checkpoint was trained at "
+                            f"{scene['height']}x{scene['width']}: no integer downscale matches")
+        dataset = load_dataset(args.data, int(factor), tuple(scene["background"]),
+                               allow_outside=args.allow_outside, progress=False)
+    split = dataset.train if args.split == "train" else dataset.test
+    scores, ssims = [], []
+    for v in range(split.num_views):
+        image = render_image(renderer, split.poses[v], split.intrinsics[v], split.height,
+                             split.width, scene["background"])["color"]
+        scores.append(psnr(image, split.images[v]))
+        ssims.append(ssim(image, split.images[v]))
+    print(json.dumps({"split": args.split, "split_rule": dataset.split_rule,
+                      "n_views": split.num_views, "psnr": round(float(np.mean(scores)), 4),
+                      "ssim": round(float(np.mean(ssims)), 4),
+                      "views": {n: round(s, 4) for n, s in zip(split.names, scores)}}))
+    return 0
+
+
+def cmd_render(args) -> int:
+    """Render a checkpoint from given poses or on an orbit."""
+    import imageio.v3 as iio
+    from tqdm import tqdm
+
+    from .data.transforms import pose_matrix, read_json
+    from .renderer import render_image
+    from .training import orbit_poses, to_uint8
+
+    renderer, run = _checkpoint_renderer(args)
+    scene = run["scene"]
+    camera = scene["camera"]
+    if args.orbit:
+        poses = orbit_poses(camera, args.orbit)
+    else:
+        path = Path(args.poses)
+        frames = read_json(path).get("frames")
+        if not isinstance(frames, list) or not frames:
+            raise DataError(f"{path}: field 'frames' must be a non-empty list")
+        poses = np.stack([pose_matrix(f.get("transform_matrix") if isinstance(f, dict) else None,
+                                      f"{path}: frames[{k}].transform_matrix")
+                          for k, f in enumerate(frames)])
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    frames = []
+    for k, pose in enumerate(tqdm(poses, unit="view", disable=args.quiet, leave=False)):
+        image = to_uint8(render_image(renderer, pose, camera["intrinsics"], camera["height"],
+                                      camera["width"], scene["background"])["color"])
+        iio.imwrite(out / f"{k:04d}.png", image)
+        frames.append(image)
+    if args.video:
+        video = Path(args.video)
+        if video.suffix.lower() == ".gif":
+            iio.imwrite(video, np.stack(frames), duration=1000 / args.fps, loop=0)
+        else:
+            iio.imwrite(video, np.stack(frames), fps=args.fps)
+    print(json.dumps({"views": len(frames), "out": str(out),
+                      "video": None if not args.video else str(args.video)}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="clnerf",
@@ -35,6 +227,58 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     devices = sub.add_parser("devices", help="list OpenCL platforms and devices")
     devices.set_defaults(func=cmd_devices)
+
+    from .models import model_names
+
+    train = sub.add_parser("train", help="train a radiance field",
+                           description="Train a radiance field. Without DATA: the built-in scene.")
+    train.add_argument("data", nargs="?", default=None,
+                       help="Blender/NeRF-synthetic folder, transforms.json, or tiny-NeRF .npz")
+    train.add_argument("--out", help="run folder (checkpoint, metrics, plot, renders)")
+    budget = train.add_mutually_exclusive_group()
+    budget.add_argument("--minutes", type=positive_float,
+                        help=f"training wall time (default {DEFAULT_MINUTES:g} without --steps)")
+    budget.add_argument("--steps", type=positive_int, help="number of training steps")
+    train.add_argument("--downscale", type=positive_int, default=1,
+                       help="area-average images by this factor (must divide the size)")
+    train.add_argument("--model", choices=model_names(), default="tiny")
+    train.add_argument("--background", type=background_colour, default=(1.0, 1.0, 1.0),
+                       help="white, black or R,G,B: the colour behind transparent pixels")
+    train.add_argument("--batch-rays", dest="batch_rays", type=positive_int)
+    train.add_argument("--samples", dest="n_samples", type=positive_int,
+                       help="samples per ray")
+    train.add_argument("--lr", type=positive_float, help="initial learning rate")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
+    train.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
+    train.add_argument("--checkpoint-every", type=positive_float, default=30.0, metavar="S",
+                       help="seconds of training between checkpoints (default 30)")
+    train.set_defaults(func=cmd_train)
+
+    evaluate = sub.add_parser("eval", help="PSNR of a checkpoint on a dataset split")
+    evaluate.add_argument("checkpoint", help="checkpoint.npz or its run folder")
+    evaluate.add_argument("data", nargs="?", default=None,
+                          help="the dataset (default: the built-in scene)")
+    evaluate.add_argument("--split", choices=["test", "train"], default="test")
+    evaluate.set_defaults(func=cmd_eval)
+
+    render = sub.add_parser("render", help="render novel views of a checkpoint")
+    render.add_argument("checkpoint", help="checkpoint.npz or its run folder")
+    where = render.add_mutually_exclusive_group(required=True)
+    where.add_argument("--poses", metavar="TRANSFORMS_JSON",
+                       help="a transforms file whose frames give the poses")
+    where.add_argument("--orbit", type=positive_int, metavar="N",
+                       help="N views on a circle around the scene")
+    render.add_argument("--out", required=True, help="folder for the PNG frames")
+    render.add_argument("--video", help="also write the frames as FILE.gif or FILE.mp4")
+    render.add_argument("--fps", type=positive_float, default=24.0)
+    render.set_defaults(func=cmd_render)
+
+    for p in (train, evaluate, render):
+        p.add_argument("--device", help="OpenCL device: P:D indices or a name substring")
+        p.add_argument("--allow-outside", action="store_true",
+                       help="accept image paths outside the dataset folder")
+        p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
     return parser
 
 
