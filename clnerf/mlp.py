@@ -1,0 +1,375 @@
+"""Dense layers and MLPs on blocked activations (kernels/mlp.cl).
+
+A :class:`DenseLayer` computes, for n samples in the blocked layout
+``real [NB, F, 16]`` (:mod:`clnerf.blocked`)::
+
+    z = x W^T + b,    y = act(z),    act in {none, relu, sigmoid}
+
+with ``W`` row-major ``[O, I]`` (torch's Linear convention). A skip layer
+reads a second input ``x_skip`` whose features follow those of ``x``:
+``z = x W1^T + x_skip W2^T + b`` with ``W = [W1 | W2]``, no concatenation
+copy. With ``dz = dy * act'(z)`` taken from the saved output
+(``relu' = [y > 0]``, ``sigmoid' = y (1 - y)``), the backward is::
+
+    dx = dz W1,   dx_skip = dz W2,   dW = dz^T [x | x_skip],   db = sum_n dz
+
+One backward kernel runs one work-group per chunk of sample blocks: it
+stages the chunk's dz and inputs in local memory (reading dy, y and x once
+for all three products), computes the chunk's dx and dx_skip and writes its
+partial sums of dW and db; a second kernel adds the chunks, so the reduction
+over the samples needs no atomics. An :class:`MLP` chains dense layers built from
+an :class:`MLPConfig` and owns their parameters, gradients and activations.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+from .blocked import BLOCK, n_blocks
+from .buffers import output
+from .stage import Stage
+
+ACTIVATIONS = {"none": 0, "relu": 1, "sigmoid": 2}  # ACT_* in kernels/mlp.cl
+
+# Register blocks (build-time defines of kernels/mlp.cl): a work-item keeps
+# FWD_OUTPUTS x FWD_BLOCKS (forward: outputs x sample blocks), DX_INPUTS x
+# DX_BLOCKS (dx) or DW_OUTPUTS x DW_INPUTS (dW tile) real16 accumulators.
+REGISTER_BLOCKS = dict(FWD_OUTPUTS=8, FWD_BLOCKS=2, DX_INPUTS=8, DX_BLOCKS=2,
+                       DW_OUTPUTS=4, DW_INPUTS=4)
+
+# Fixed local sizes (on PoCL a new local size costs a compile).
+FORWARD_LOCAL = (1, 16)
+BACKWARD_LOCAL = 16  # work-items sharing one staged chunk
+SUM_LOCAL = 16
+
+# Local memory staging one chunk of the backward: a chunk of C sample blocks
+# takes C (n_out + n_in + n_skip + 1) real16s. 1 MiB stays in the L2 cache of
+# the CPUs here; a chunk has at most MAX_CHUNK_BLOCKS blocks (longer chunks
+# gained nothing measurable and cut the parallelism at small n).
+STAGE_BYTES = 1 << 20
+MAX_CHUNK_BLOCKS = 64
+
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+class DenseGrads(NamedTuple):
+    """Gradients of a dense layer; an input gradient not asked for is None."""
+
+    dx: object  # real [NB, n_in, 16] blocked
+    dweight: object  # real [n_out, n_in + n_skip]
+    dbias: object  # real [n_out]
+    dx_skip: object = None  # real [NB, n_skip, 16] blocked
+
+
+class DenseLayer(Stage):
+    """``y = act(x W1^T + x_skip W2^T + b)`` on blocked activations.
+
+    Args:
+        rt: the runtime; dtype: float32 or float64.
+        n_in: features of the input ``x``.
+        n_out: output features.
+        activation: "none", "relu" or "sigmoid".
+        n_skip: features of a second input concatenated after ``x`` (a skip
+            connection); 0 for a plain layer.
+        source: replacement text of kernels/mlp.cl (mutation tests).
+    """
+
+    kernel_file = "mlp.cl"
+
+    def __init__(self, rt=None, dtype="float", n_in: int = 1, n_out: int = 1,
+                 activation: str = "none", n_skip: int = 0, source=None):
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation {activation!r} is not supported; "
+                             f"use one of {sorted(ACTIVATIONS)}")
+        if n_in < 1 or n_out < 1 or n_skip < 0:
+            raise ValueError(f"bad layer sizes n_in={n_in}, n_out={n_out}, n_skip={n_skip}")
+        super().__init__(rt, dtype, source, ACTIVATION=ACTIVATIONS[activation],
+                         **REGISTER_BLOCKS)
+        self.n_in, self.n_out, self.n_skip = n_in, n_out, n_skip
+        self.activation = activation
+        self.defines["STAGE_VECTORS"] = self._stage_vectors()
+        self._forward_kernel = self.kernel("dense_forward")
+        self._backward_kernel = self.kernel("dense_backward")
+        self._sum_kernel = self.kernel("dense_sum_partials")
+        self._partial_w = self._partial_b = None  # reduction scratch, grown on demand
+
+    @property
+    def weight_shape(self) -> tuple[int, int]:
+        return (self.n_out, self.n_in + self.n_skip)
+
+    # -- argument checks ----------------------------------------------------
+    def _check(self, name: str, array, shape):
+        self.check_dtype(**{name: array})
+        if tuple(array.shape) != tuple(shape):
+            raise ValueError(f"{name} must have shape {list(shape)}, got {list(array.shape)}")
+
+    def _check_inputs(self, n: int, x, x_skip, weight):
+        if (x_skip is None) != (self.n_skip == 0):
+            raise ValueError("x_skip must be given exactly when the layer has n_skip > 0")
+        nb = n_blocks(n)
+        self._check("x", x, (nb, self.n_in, BLOCK))
+        if x_skip is not None:
+            self._check("x_skip", x_skip, (nb, self.n_skip, BLOCK))
+        self._check("weight", weight, self.weight_shape)
+
+    # -- forward ------------------------------------------------------------
+    def forward(self, x, weight, bias, n: int, x_skip=None, out=None):
+        """``y = act(x W1^T + x_skip W2^T + b)`` for n samples.
+
+        Args:
+            x: real [NB, n_in, 16] blocked; x_skip: real [NB, n_skip, 16]
+                blocked (skip layers only).
+            weight: real [n_out, n_in + n_skip]; bias: real [n_out].
+            n: true sample count (NB = ceil(n / 16)).
+            out: optional preallocated y.
+
+        Returns:
+            y: real [NB, n_out, 16] blocked, padded lanes zero.
+        """
+        self._check_inputs(n, x, x_skip, weight)
+        self._check("bias", bias, (self.n_out,))
+        nb = n_blocks(n)
+        y = output(self.rt, out, (nb, self.n_out, BLOCK), self.dtype, "out")
+        self.rt.launch(self._forward_kernel,
+                       (_ceil_div(self.n_out, REGISTER_BLOCKS["FWD_OUTPUTS"]),
+                        _ceil_div(nb, REGISTER_BLOCKS["FWD_BLOCKS"])), FORWARD_LOCAL,
+                       # x: real16 [NB][n_in]; x_skip: real16 [NB][n_skip]
+                       x, self.n_in, x if x_skip is None else x_skip, self.n_skip,
+                       # weight: real [n_out][n_in + n_skip]; bias: real [n_out]
+                       weight, bias,
+                       # y: real16 [NB][n_out]
+                       y, self.n_out, n)
+        return y
+
+    # -- backward -----------------------------------------------------------
+    def backward(self, dy, y, x, weight, n: int, x_skip=None, need_dx: bool = True,
+                 need_dx_skip: bool = True, accumulate_dx: bool = False,
+                 out: DenseGrads | None = None) -> DenseGrads:
+        """Gradients through :meth:`forward` from ``dy = dL/dy``.
+
+        Args:
+            dy: real [NB, n_out, 16] blocked, padded lanes zero.
+            y: real [NB, n_out, 16], the forward's output (act' is taken from it).
+            x, x_skip, weight, n: the forward's inputs.
+            need_dx, need_dx_skip: compute dx / dx_skip; nothing is computed
+                for an input gradient that is not needed.
+            accumulate_dx: add dx and dx_skip into the buffers given in ``out``
+                instead of overwriting them (for an input read by several
+                layers). The parameter gradients are always overwritten.
+            out: optional DenseGrads of preallocated buffers (None fields are
+                allocated).
+
+        Returns:
+            DenseGrads(dx real [NB, n_in, 16] or None, dweight real
+            [n_out, n_in + n_skip], dbias real [n_out], dx_skip real
+            [NB, n_skip, 16] or None).
+        """
+        self._check_inputs(n, x, x_skip, weight)
+        nb = n_blocks(n)
+        self._check("dy", dy, (nb, self.n_out, BLOCK))
+        self._check("y", y, (nb, self.n_out, BLOCK))
+        out = out or DenseGrads(None, None, None)
+        need_dx_skip = need_dx_skip and x_skip is not None
+        if accumulate_dx and ((need_dx and out.dx is None)
+                              or (need_dx_skip and out.dx_skip is None)):
+            raise ValueError("accumulate_dx needs the input-gradient buffers in out")
+        dx = self._input_grad_buffer(out.dx, self.n_in, n, "dx") if need_dx else None
+        dx_skip = (self._input_grad_buffer(out.dx_skip, self.n_skip, n, "dx_skip")
+                   if need_dx_skip else None)
+        dweight = output(self.rt, out.dweight, self.weight_shape, self.dtype, "dweight")
+        dbias = output(self.rt, out.dbias, (self.n_out,), self.dtype, "dbias")
+        chunk_blocks = self.chunk_blocks()
+        chunks = _ceil_div(nb, chunk_blocks)
+        partial_w, partial_b = self._partials(chunks)
+        if chunks:
+            self.rt.launch(self._backward_kernel, (BACKWARD_LOCAL, chunks),
+                           (BACKWARD_LOCAL, 1),  # one work-group per chunk
+                           # dy, y: real16 [NB][n_out]
+                           dy, y, self.n_out,
+                           # x: real16 [NB][n_in]; x_skip: real16 [NB][n_skip]
+                           x, self.n_in, x if x_skip is None else x_skip, self.n_skip,
+                           # weight: real [n_out][n_in + n_skip]
+                           weight, n, chunk_blocks,
+                           # dx: real16 [NB][n_in]; dx_skip: real16 [NB][n_skip]
+                           partial_w if dx is None else dx, int(need_dx),
+                           partial_w if dx_skip is None else dx_skip, int(need_dx_skip),
+                           int(accumulate_dx),
+                           # partial_w: real [chunks][w_stride]; partial_b: real [chunks][b_stride]
+                           partial_w, partial_w.shape[1], partial_b, partial_b.shape[1])
+        self._sum_chunks(partial_w, chunks, dweight)
+        self._sum_chunks(partial_b, chunks, dbias)
+        return DenseGrads(dx, dweight, dbias, dx_skip)
+
+    def _input_grad_buffer(self, out, features: int, n: int, name: str):
+        return output(self.rt, out, (n_blocks(n), features, BLOCK), self.dtype, name)
+
+    def _stage_vectors(self) -> int:
+        """real16s of local memory staging one chunk (STAGE_VECTORS)."""
+        stage_bytes = min(STAGE_BYTES, self.rt.device.local_mem_size)
+        vector_bytes = BLOCK * self.dtype.itemsize
+        if stage_bytes < self._staged_rows() * vector_bytes:
+            raise ValueError(
+                f"the backward of a {self.n_in}+{self.n_skip}->{self.n_out} layer "
+                f"needs {self._staged_rows() * vector_bytes} bytes of local memory; "
+                f"{self.rt.device.name} has {stage_bytes}")
+        return stage_bytes // vector_bytes
+
+    def _staged_rows(self) -> int:
+        """Staged real16s per sample block: dz, x, x_skip and the constant 1."""
+        return self.n_out + self.n_in + self.n_skip + 1
+
+    def chunk_blocks(self) -> int:
+        """Sample blocks per chunk of the backward."""
+        return min(MAX_CHUNK_BLOCKS, self.defines["STAGE_VECTORS"] // self._staged_rows())
+
+    def _partials(self, chunks: int):
+        """Scratch real [chunks, P rounded up to 16] for the weight (P = O I) and
+        bias (P = O) partial sums, reused while large enough."""
+        if self._partial_w is None or self._partial_w.shape[0] < chunks:
+            def rows(size):
+                return self.rt.empty((chunks, _ceil_div(size, BLOCK) * BLOCK), self.dtype)
+            self._partial_w = rows(self.n_out * (self.n_in + self.n_skip))
+            self._partial_b = rows(self.n_out)
+        return self._partial_w, self._partial_b
+
+    def _sum_chunks(self, partial, chunks: int, total):
+        """total = sum of the first ``chunks`` rows of partial (zero if none)."""
+        self.rt.launch(self._sum_kernel, _ceil_div(total.size, BLOCK), SUM_LOCAL,
+                       # partial: real16 [chunks][stride / 16]; total: real [size]
+                       partial, partial.shape[1] // BLOCK, chunks, total, total.size)
+
+
+# ---------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MLPConfig:
+    """A stack of dense layers; JSON-able through dataclasses.asdict."""
+
+    n_in: int  # input features
+    width: int  # features of every hidden layer
+    depth: int  # hidden layers (the output layer comes on top)
+    n_out: int  # output features
+    skip: int | None = None  # layer (1 <= skip <= depth) whose input is [h, network input]
+    hidden_activation: str = "relu"  # act of the hidden layers
+    output_activation: str = "none"  # act of the output layer
+
+    def layer_sizes(self) -> list[tuple[int, int, int]]:
+        """(n_in, n_skip, n_out) of each of the depth + 1 layers."""
+        if self.depth < 1:
+            raise ValueError(f"depth must be >= 1, got {self.depth}")
+        if self.skip is not None and not 1 <= self.skip <= self.depth:
+            raise ValueError(f"skip must be None or in [1, {self.depth}], got {self.skip}")
+        return [(self.n_in if layer == 0 else self.width,
+                 self.n_in if layer == self.skip else 0,
+                 self.width if layer < self.depth else self.n_out)
+                for layer in range(self.depth + 1)]
+
+
+class MLP:
+    """Dense layers with their parameters, gradients and activations on the device.
+
+    Parameters start as torch's default Linear init, weights and biases
+    ``U(-1/sqrt(fan_in), 1/sqrt(fan_in))``, drawn from a seeded numpy
+    generator. :meth:`forward` keeps every layer's output for
+    :meth:`backward`; buffers grow to the largest sample count seen and are
+    reused, so a training step allocates nothing.
+
+    Args:
+        rt: the runtime; dtype: float32 or float64; config: an MLPConfig.
+        seed: seed of the parameter initialisation.
+    """
+
+    def __init__(self, rt, dtype, config: MLPConfig, seed: int = 0):
+        self.config = config
+        self.layers = [
+            DenseLayer(rt, dtype, n_in, n_out,
+                       config.hidden_activation if layer < config.depth
+                       else config.output_activation, n_skip)
+            for layer, (n_in, n_skip, n_out) in enumerate(config.layer_sizes())]
+        self.rt, self.dtype = self.layers[0].rt, self.layers[0].dtype
+        rng = np.random.default_rng(seed)
+        self.weights, self.biases = [], []
+        for layer in self.layers:
+            bound = 1.0 / np.sqrt(layer.n_in + layer.n_skip)
+            self.weights.append(self._uniform(rng, bound, layer.weight_shape))
+            self.biases.append(self._uniform(rng, bound, (layer.n_out,)))
+        self.weight_grads = [self.rt.empty(w.shape, self.dtype) for w in self.weights]
+        self.bias_grads = [self.rt.empty(b.shape, self.dtype) for b in self.biases]
+        self._capacity = 0  # sample blocks the activation buffers hold
+        self._x = None  # the input of the last forward
+
+    def _uniform(self, rng, bound: float, shape):
+        return self.rt.to_device(rng.uniform(-bound, bound, shape).astype(self.dtype))
+
+    def parameters(self) -> list[tuple[object, object]]:
+        """(parameter, gradient) buffer pairs: the weight and bias of each layer."""
+        pairs = []
+        for w, b, dw, db in zip(self.weights, self.biases, self.weight_grads, self.bias_grads):
+            pairs += [(w, dw), (b, db)]
+        return pairs
+
+    def _grow(self, nb: int):
+        """Activation and gradient buffers for at least nb sample blocks."""
+        if nb <= self._capacity:
+            return
+        # outputs[l]: real [NB, n_out of layer l, 16]
+        self._outputs = [self.rt.empty((nb, layer.n_out, BLOCK), self.dtype)
+                         for layer in self.layers]
+        # ping-pong gradients of the hidden activations: real [NB, width, 16]
+        self._hidden_grads = [self.rt.empty((nb, self.config.width, BLOCK), self.dtype)
+                              for _ in range(2)]
+        # dL/dx: real [NB, n_in, 16]
+        self._input_grad = self.rt.empty((nb, self.config.n_in, BLOCK), self.dtype)
+        self._capacity = nb
+
+    def forward(self, x, n: int):
+        """Network output for n samples.
+
+        Args:
+            x: real [NB, n_in, 16] blocked; read again by :meth:`backward`, so
+                it must stay unchanged until then.
+        Returns:
+            real [NB, n_out, 16] blocked, owned by the MLP (overwritten by the
+            next forward).
+        """
+        nb = n_blocks(n)
+        self._grow(nb)
+        self._x = x
+        h = x
+        for layer, w, b, y in zip(self.layers, self.weights, self.biases, self._outputs):
+            h = layer.forward(h, w, b, n, x_skip=x if layer.n_skip else None, out=y[:nb])
+        return h
+
+    def backward(self, dy, n: int, need_dx: bool = False):
+        """Parameter gradients (into :attr:`weight_grads` and :attr:`bias_grads`)
+        from ``dy = dL/d(output)`` of the last forward, over the same n samples.
+
+        Args:
+            dy: real [NB, n_out, 16] blocked, padded lanes zero.
+            need_dx: also compute dL/dx (through the first layer and the skip).
+        Returns:
+            dL/dx real [NB, n_in, 16] blocked (owned by the MLP), or None.
+        """
+        nb = n_blocks(n)
+        x = self._x
+        input_grad = self._input_grad[:nb] if need_dx else None
+        grad = dy
+        for index in reversed(range(len(self.layers))):
+            layer, first = self.layers[index], index == 0
+            g = layer.backward(
+                grad, self._outputs[index][:nb],
+                x if first else self._outputs[index - 1][:nb], self.weights[index], n,
+                x_skip=x if layer.n_skip else None,
+                need_dx=need_dx or not first, need_dx_skip=need_dx,
+                # the first layer adds its dx to the skip layer's dx_skip
+                accumulate_dx=first and need_dx and self.config.skip is not None,
+                out=DenseGrads(input_grad if first else self._hidden_grads[index % 2][:nb],
+                               self.weight_grads[index], self.bias_grads[index], input_grad))
+            grad = g.dx
+        return input_grad
