@@ -87,3 +87,150 @@ def composite(sigma, rgb, t_start, t_end, packed_info, background):
         and background. See :mod:`clnerf.composite` for the formulas.
     """
     return _Composite.apply(sigma, rgb, t_start, t_end, packed_info, background)
+
+
+# -- frequency encoding ---------------------------------------------------------
+
+
+def to_cl_blocked(t: torch.Tensor):
+    """torch [N, F] -> pyopencl real [NB, F, 16] in the blocked layout."""
+    from .blocked import to_blocked
+
+    return to_cl(torch.from_numpy(to_blocked(t.detach().cpu().numpy())))
+
+
+def to_torch_blocked(a, n: int) -> torch.Tensor:
+    """pyopencl [NB, F, 16] blocked -> torch [N, F] (waits for the queue)."""
+    from .blocked import from_blocked
+
+    return torch.from_numpy(from_blocked(a.get(), n))
+
+
+class _FrequencyEncode(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, n_freqs, include_input):
+        from .encoding_frequency import FrequencyEncoding
+
+        st = stage(FrequencyEncoding, real_of(x), n_freqs=n_freqs,
+                   include_input=include_input)
+        xb = to_cl_blocked(x)  # x: real [NB, D, 16]
+        ctx.stage, ctx.xb = st, xb
+        return to_torch_blocked(st.forward(xb, x.shape[0]), x.shape[0])
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, dy):
+        dyb = to_cl_blocked(dy)  # dy: real [NB, F, 16]
+        dxb = ctx.stage.backward(ctx.xb, dyb, dy.shape[0])
+        return to_torch_blocked(dxb, dy.shape[0]), None, None
+
+
+def frequency_encode(x, n_freqs, include_input=True):
+    """NeRF frequency encoding with the OpenCL kernel.
+
+    Args:
+        x: [N, D] float32 or float64 (scale positions into [-1, 1] first).
+        n_freqs: L, the number of octaves.
+        include_input: put x itself first.
+
+    Returns:
+        [N, D (include_input + 2 L)]: ``[x,] sin(2^0 x), cos(2^0 x), ...,
+        sin(2^(L-1) x), cos(2^(L-1) x)``, each block D wide (no factor of pi);
+        differentiable in x. See :mod:`clnerf.encoding_frequency`.
+    """
+    return _FrequencyEncode.apply(x, int(n_freqs), bool(include_input))
+
+
+# -- dense layers -----------------------------------------------------------------
+
+
+class _MLPLayer(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, activation):
+        from .mlp import DenseLayer
+
+        n, n_in = x.shape
+        st = stage(DenseLayer, real_of(x), n_in=n_in, n_out=weight.shape[0],
+                   activation=activation)
+        xb, wcl = to_cl_blocked(x), to_cl(weight)  # x: real [NB, I, 16]; weight: real [O, I]
+        yb = st.forward(xb, wcl, to_cl(bias), n)  # y: real [NB, O, 16]
+        ctx.stage, ctx.cl_args = st, (yb, xb, wcl)
+        return to_torch_blocked(yb, n)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, dy):
+        yb, xb, wcl = ctx.cl_args
+        grads = ctx.stage.backward(to_cl_blocked(dy), yb, xb, wcl, dy.shape[0],
+                                   need_dx=ctx.needs_input_grad[0])
+        dx = None if grads.dx is None else to_torch_blocked(grads.dx, dy.shape[0])
+        return dx, to_torch(grads.dweight), to_torch(grads.dbias), None
+
+
+def mlp_layer(x, weight, bias, activation="none"):
+    """One dense layer with the OpenCL kernels.
+
+    Args:
+        x: [N, I] float32 or float64; weight: [O, I] (torch's Linear layout);
+            bias: [O]; all of one dtype.
+        activation: "none", "relu" or "sigmoid".
+
+    Returns:
+        act(x @ weight.T + bias) [N, O], differentiable in x, weight and bias.
+        See :mod:`clnerf.mlp` for the kernels.
+    """
+    return _MLPLayer.apply(x, weight, bias, activation)
+
+
+# -- multiresolution hash encoding -------------------------------------------------
+
+
+class _HashEncode(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, table, config):
+        from .encoding_hash import HashEncoding
+
+        st = stage(HashEncoding, real_of(table), config=config)
+        xb = to_cl_blocked(x.to(table.dtype))  # x: real [NB, 3, 16]
+        yb = st.forward(xb, to_cl(table), x.shape[0])  # table: real [rows, F]
+        ctx.stage, ctx.xb = st, xb
+        return to_torch_blocked(yb, x.shape[0])  # y: real [NB, L F, 16]
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, dy):
+        dyb = to_cl_blocked(dy)  # dy: real [NB, L F, 16]
+        grad_table = ctx.stage.backward(ctx.xb, dyb, dy.shape[0])  # real [rows, F]
+        return None, to_torch(grad_table), None
+
+
+def hash_encode(x, table, config):
+    """Multiresolution hash encoding with the OpenCL kernels.
+
+    Args:
+        x: [N, 3] positions in [-1, 1] (clamped into the box).
+        table: [rows, F] float32 or float64, ``rows = config.n_rows``; x is
+            converted to its dtype.
+        config: a :class:`clnerf.encoding_hash.HashEncodingConfig`.
+
+    Returns:
+        [N, L F] trilinearly interpolated level features, level-major;
+        differentiable in the table only (no gradient into x). See
+        :mod:`clnerf.encoding_hash`.
+    """
+    return _HashEncode.apply(x, table, config)
+
+
+# -- spherical harmonics ------------------------------------------------------------
+
+
+def sh_encode(d):
+    """Degree-4 spherical harmonics (16 values) of unit directions d [N, 3]
+    (float32 or float64) with the OpenCL kernel -> [N, 16]. Not
+    differentiable: no parameter lies upstream of a direction. See
+    :mod:`clnerf.encoding_sh`."""
+    from .encoding_sh import SphericalHarmonicsEncoding
+
+    st = stage(SphericalHarmonicsEncoding, real_of(d))
+    yb = st.forward(to_cl_blocked(d), d.shape[0])  # d: real [NB, 3, 16] -> y: real [NB, 16, 16]
+    return to_torch_blocked(yb, d.shape[0])
