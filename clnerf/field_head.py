@@ -62,29 +62,43 @@ class FieldHead(Stage):
         self.density = density
         self.density_bias = self.dtype.type(density_bias)
         self._forward = self.kernel("field_head_forward")
-        self._backward = self.kernel("field_head_backward")
+        self._density_backward = self.kernel("field_head_density_backward")
+        self._colour_backward = self.kernel("field_head_colour_backward")
 
-    def forward(self, raw, n_samples: int, sigma=None, rgb=None):
-        """Enqueue the activations of the first ``n_samples`` samples of ``raw``.
+    @staticmethod
+    def _colour_source(raw, raw_colour):
+        """(buffer, first feature) of the raw colour: features 1..3 of the
+        4-feature raw output, or features 0..2 of a separate [NB, 3, 16]."""
+        return (raw, 1) if raw_colour is None else (raw_colour, 0)
+
+    def forward(self, raw, n_samples: int, sigma=None, rgb=None, raw_colour=None):
+        """Enqueue the activations of the first ``n_samples`` samples.
 
         Args:
-            raw: real [NB, 4, 16] blocked, NB = ceil(n_samples / 16).
+            raw: real [NB, 4, 16] blocked (density, then colour), NB =
+                ceil(n_samples / 16); or, with ``raw_colour``, real [NB, F, 16]
+                whose feature 0 is the raw density.
             n_samples: S, the number of real (not padding) samples.
             sigma, rgb: optional output buffers real [S] and real [S, 3].
+            raw_colour: optional real [NB, 3, 16], the raw colour.
 
         Returns:
             ``(sigma real [S], rgb real [S, 3])``.
         """
-        self._check_raw(raw, n_samples)
+        colour, offset = self._colour_source(raw, raw_colour)
+        self._check_raw(raw, n_samples, RAW_FEATURES if raw_colour is None else None)
+        if raw_colour is not None:
+            self._check_raw(raw_colour, n_samples, 3)
         sigma = output(self.rt, sigma, (n_samples,), self.dtype, "sigma")
         rgb = output(self.rt, rgb, (n_samples, 3), self.dtype, "rgb")
-        # raw: real [NB, 4, 16] -> sigma: real [S], rgb: real [S, 3]; one work-item per block
-        self.rt.launch(self._forward, raw.shape[0], LOCAL_SIZE,
-                       n_samples, raw, self.density_bias, sigma, rgb)
+        # raw: real [NB, Fd, 16], colour: real [NB, Fc, 16] -> sigma: real [S],
+        # rgb: real [S, 3]; one work-item per block
+        self.rt.launch(self._forward, raw.shape[0], LOCAL_SIZE, n_samples, raw, raw.shape[1],
+                       colour, colour.shape[1], offset, self.density_bias, sigma, rgb)
         return sigma, rgb
 
     def backward(self, raw, dsigma, drgb, draw=None):
-        """Enqueue the gradient with respect to ``raw``.
+        """Enqueue the gradient with respect to the 4-feature ``raw``.
 
         Args:
             raw: real [NB, 4, 16], the forward's input.
@@ -94,21 +108,60 @@ class FieldHead(Stage):
         Returns:
             ``draw`` real [NB, 4, 16], zero in the padding lanes.
         """
-        n_samples = dsigma.shape[0]
-        self._check_raw(raw, n_samples)
-        self.check_dtype(dsigma=dsigma, drgb=drgb)
-        if drgb.shape != (n_samples, 3):
-            raise ValueError(f"drgb must be [{n_samples}, 3] like dsigma, got {list(drgb.shape)}")
+        if drgb.shape != (dsigma.shape[0], 3):
+            raise ValueError(f"drgb must be [{dsigma.shape[0]}, 3] like dsigma, "
+                             f"got {list(drgb.shape)}")
+        self._check_raw(raw, dsigma.shape[0], RAW_FEATURES)
         draw = output(self.rt, draw, raw.shape, self.dtype, "draw")
-        blocks = raw.shape[0]
-        # raw: real [NB, 4, 16], dsigma: real [S], drgb: real [S, 3] -> draw: real [NB, 4, 16]
-        self.rt.launch(self._backward, blocks, LOCAL_SIZE, n_samples, blocks,
-                       raw, self.density_bias, dsigma, drgb, draw)
-        return draw
+        self.backward_colour(raw, drgb, draw)
+        return self.backward_density(raw, dsigma, draw)
 
-    def _check_raw(self, raw, n_samples: int):
+    def backward_density(self, raw, dsigma, d_raw, accumulate: bool = False):
+        """d_raw[:, 0] = dsigma * density'(raw[:, 0]) (added to it when
+        ``accumulate``); the other features of d_raw are left as they are.
+
+        raw, d_raw: real [NB, F, 16]; dsigma: real [S]. Returns d_raw.
+        """
+        n_samples = dsigma.shape[0]
+        self.check_dtype(dsigma=dsigma, d_raw=d_raw)
+        self._check_raw(raw, n_samples)
+        if d_raw.shape != raw.shape:
+            raise ValueError(f"d_raw must be {list(raw.shape)} like raw, got {list(d_raw.shape)}")
+        # raw, d_raw: real [NB, F, 16]; dsigma: real [S]
+        self.rt.launch(self._density_backward, raw.shape[0], LOCAL_SIZE, n_samples,
+                       raw.shape[0], raw, raw.shape[1], self.density_bias, dsigma,
+                       int(accumulate), d_raw)
+        return d_raw
+
+    def backward_colour(self, colour, drgb, d_colour):
+        """d_colour = drgb * sigmoid'(colour) on the colour features of
+        ``colour``: features 1..3 of a 4-feature raw output, or all of a
+        3-feature raw colour. Other features of d_colour are left as they are.
+
+        colour, d_colour: real [NB, 4 or 3, 16]; drgb: real [S, 3]. Returns d_colour.
+        """
+        n_samples = drgb.shape[0]
+        self.check_dtype(colour=colour, drgb=drgb, d_colour=d_colour)
+        if drgb.shape != (n_samples, 3):
+            raise ValueError(f"drgb must be [S, 3], got {list(drgb.shape)}")
+        expected = (n_blocks(n_samples), colour.shape[1], BLOCK)
+        if colour.shape != expected or colour.shape[1] not in (3, RAW_FEATURES) \
+                or d_colour.shape != colour.shape:
+            raise ValueError(f"colour and d_colour must be blocked [{expected[0]}, 3 or 4, 16] "
+                             f"for {n_samples} samples, got {list(colour.shape)} and "
+                             f"{list(d_colour.shape)}")
+        offset = colour.shape[1] - 3
+        # colour, d_colour: real [NB, Fc, 16]; drgb: real [S, 3]
+        self.rt.launch(self._colour_backward, colour.shape[0], LOCAL_SIZE, n_samples,
+                       colour.shape[0], colour, colour.shape[1], offset, drgb, d_colour)
+        return d_colour
+
+    def _check_raw(self, raw, n_samples: int, features: int | None = None):
+        """raw must be blocked [ceil(S / 16), features (any if None), 16]."""
         self.check_dtype(raw=raw)
-        expected = (n_blocks(n_samples), RAW_FEATURES, BLOCK)
-        if raw.shape != expected:
-            raise ValueError(f"raw must be blocked {list(expected)} for {n_samples} samples, "
+        nb = n_blocks(n_samples)
+        if raw.ndim != 3 or raw.shape[0] != nb or raw.shape[2] != BLOCK or raw.shape[1] < 1 \
+                or (features is not None and raw.shape[1] != features):
+            want = [nb, features or "F", BLOCK]
+            raise ValueError(f"raw must be blocked {want} for {n_samples} samples, "
                              f"got {list(raw.shape)}")

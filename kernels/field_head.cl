@@ -1,8 +1,8 @@
 /* field_head.cl: the NeRF output activations, between the MLP's raw output
  * and compositing, and their backward.
  *
- * raw is the MLP output in the blocked layout, real [NB, 4, 16]; for sample
- * n, feature 0 is the raw density x and features 1..3 the raw colour y_c:
+ * The raw inputs are network outputs in the blocked layout; for sample n, x is
+ * the raw density and y_c (c = 0..2) the raw colour:
  *   sigma_n   = density(x + density_bias)
  *   rgb_{n,c} = sigmoid(y_c) = 1 / (1 + exp(-y_c))
  * The density activation is chosen at build time:
@@ -18,8 +18,6 @@
  * that exp and friends run as vector calls (PoCL does not vectorize a
  * work-item loop around a scalar exp call).
  */
-
-#define RAW_FEATURES 4
 
 /* sigmoid(y) = 1 / (1 + e^-y) = e^y / (1 + e^y), written with e = exp(-|y|)
  * <= 1 so that nothing overflows. */
@@ -69,9 +67,16 @@ inline real16 load_lanes(const __global real *in, const int count, const int str
 }
 
 /* Forward: one work-item per block b, samples 16 b .. 16 b + count - 1.
- * raw: real [NB, 4, 16] blocked;  sigma: real [S];  rgb: real [S, 3] */
+ * raw_density: real [NB, Fd, 16] blocked, raw density at feature 0;
+ * raw_colour: real [NB, Fc, 16] blocked, raw colour at features c0 .. c0 + 2
+ * (the tiny model passes one [NB, 4, 16] buffer as both, with c0 = 1);
+ * sigma: real [S];  rgb: real [S, 3] */
 __kernel void field_head_forward(const int n_samples,
-                                 __global const real *raw,
+                                 __global const real *raw_density,
+                                 const int density_features,
+                                 __global const real *raw_colour,
+                                 const int colour_features,
+                                 const int colour_offset,
                                  const real density_bias,
                                  __global real *sigma,
                                  __global real *rgb)
@@ -81,24 +86,30 @@ __kernel void field_head_forward(const int n_samples,
     if (first >= n_samples)
         return;
     const int count = min(BLOCK, n_samples - first);
-    const real16 x = vload16(RAW_FEATURES * b, raw);
+    const real16 x = vload16(density_features * b, raw_density);
     store_lanes(density(x + density_bias), count, sigma + first, 1);
     for (int c = 0; c < 3; ++c) {
-        const real16 y = vload16(RAW_FEATURES * b + 1 + c, raw);
+        const real16 y = vload16(colour_features * b + colour_offset + c, raw_colour);
         store_lanes(sigmoid(y), count, rgb + 3 * first + c, 3);
     }
 }
 
-/* Backward: one work-item per block b < n_blocks, writing all 16 lanes;
- * lanes of padding samples (16 b + l >= n_samples) get zero gradients.
- * raw, draw: real [NB, 4, 16] blocked;  dsigma: real [S];  drgb: real [S, 3] */
-__kernel void field_head_backward(const int n_samples,
-                                  const int n_blocks,
-                                  __global const real *raw,
-                                  const real density_bias,
-                                  __global const real *dsigma,
-                                  __global const real *drgb,
-                                  __global real *draw)
+/* The backward is two kernels, one work-item per block b < n_blocks writing
+ * all 16 lanes; lanes of padding samples (16 b + l >= n_samples) get zero.
+ * Split so that a model whose colour network reads the density features can
+ * run the colour backward, then its colour network, then add the density
+ * gradient into feature 0 of that network's input gradient (accumulate). */
+
+/* d_raw_density[b, 0] (+)= dsigma * density'(x).
+ * raw_density, d_raw_density: real [NB, Fd, 16];  dsigma: real [S] */
+__kernel void field_head_density_backward(const int n_samples,
+                                          const int n_blocks,
+                                          __global const real *raw_density,
+                                          const int density_features,
+                                          const real density_bias,
+                                          __global const real *dsigma,
+                                          const int accumulate,
+                                          __global real *d_raw_density)
 {
     const int b = get_global_id(0);
     if (b >= n_blocks)
@@ -106,13 +117,36 @@ __kernel void field_head_backward(const int n_samples,
     const int first = b * BLOCK;
     const int count = clamp(n_samples - first, 0, BLOCK);
     const real16 lane = (real16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    const real16 zero = (real16)(0);
-    const real16 x = vload16(RAW_FEATURES * b, raw);
-    const real16 dx = load_lanes(dsigma + first, count, 1) * density_grad(x + density_bias);
-    vstore16(select(zero, dx, lane < count), RAW_FEATURES * b, draw);
+    const int at = density_features * b;
+    const real16 x = vload16(at, raw_density);
+    real16 dx = select((real16)(0),
+                       load_lanes(dsigma + first, count, 1) * density_grad(x + density_bias),
+                       lane < count);
+    if (accumulate)
+        dx += vload16(at, d_raw_density);
+    vstore16(dx, at, d_raw_density);
+}
+
+/* d_raw_colour[b, c0 + c] = drgb[., c] * sigmoid'(y_c).
+ * raw_colour, d_raw_colour: real [NB, Fc, 16];  drgb: real [S, 3] */
+__kernel void field_head_colour_backward(const int n_samples,
+                                         const int n_blocks,
+                                         __global const real *raw_colour,
+                                         const int colour_features,
+                                         const int colour_offset,
+                                         __global const real *drgb,
+                                         __global real *d_raw_colour)
+{
+    const int b = get_global_id(0);
+    if (b >= n_blocks)
+        return;
+    const int first = b * BLOCK;
+    const int count = clamp(n_samples - first, 0, BLOCK);
+    const real16 lane = (real16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
     for (int c = 0; c < 3; ++c) {
-        const real16 y = vload16(RAW_FEATURES * b + 1 + c, raw);
+        const int at = colour_features * b + colour_offset + c;
+        const real16 y = vload16(at, raw_colour);
         const real16 dy = load_lanes(drgb + 3 * first + c, count, 3) * sigmoid_grad(y);
-        vstore16(select(zero, dy, lane < count), RAW_FEATURES * b + 1 + c, draw);
+        vstore16(select((real16)(0), dy, lane < count), at, d_raw_colour);
     }
 }

@@ -60,7 +60,12 @@ def head_errors(stage, raw_rows, rng):
     drgb = rng.normal(size=(n, 3)).astype(stage.dtype)
     sigma, rgb, draw = run_kernel(stage, raw_rows, dsigma, drgb)
     want = run_reference(stage, raw_rows, dsigma, drgb)
-    floor = np.finfo(stage.dtype).tiny
+    # float32 kernels flush denormals to zero (clnerf.runtime, FLUSH_DENORMALS):
+    # a value whose true size is below the smallest normal float `tiny` may
+    # come out as 0, and such a flushed factor times an upstream gradient g is
+    # off by up to |g| tiny. The floor admits exactly that absolute error.
+    upstream = max(1.0, float(np.abs(dsigma).max(initial=0)), float(np.abs(drgb).max(initial=0)))
+    floor = upstream * np.finfo(stage.dtype).tiny / tolerance(stage.dtype)
     errors = [elementwise_rel_err(g, w, floor)
               for g, w in zip((sigma, rgb, from_blocked(draw, n)), want)]
     padding = draw.transpose(0, 2, 1).reshape(-1, 4)[n:]
@@ -137,7 +142,7 @@ def test_bad_input_is_refused(rt):
     ("softplus", "log1p(exp(-fabs(x))) + fmax(x, (real)0)", "log1p(exp(-fabs(x)))"),
     ("relu", "select((real16)(0), (real16)(1), x > 0)", "(real16)(1)"),  # relu gradient
     ("relu", "density_grad(x + density_bias)", "density_grad(x)"),  # bias dropped
-    ("relu", "vstore16(select(zero, dy, lane < count),", "vstore16(dy,"),  # padding unmasked
+    ("relu", "vstore16(select((real16)(0), dy, lane < count),", "vstore16(dy,"),  # padding unmasked
 ], ids=["colour-index", "sigmoid-grad", "grad-clamp", "forward-clamp", "softplus",
         "relu-grad", "backward-bias", "padding"])
 def test_broken_kernel_is_caught(rt, rng, density, old, new):
@@ -147,3 +152,29 @@ def test_broken_kernel_is_caught(rt, rng, density, old, new):
     with np.errstate(all="ignore"):
         errors = head_errors(broken, raw_rows, rng)
     assert not max(errors.values()) <= 1e-3, "the broken kernel went unnoticed"
+
+
+def test_separate_density_and_colour_buffers_match_the_packed_layout(rt, dtype, rng):
+    """The ngp layout (density = feature 0 of a wider buffer, colour in its own
+    [NB, 3, 16]) gives the same values, and the density backward adds into
+    feature 0 only, leaving the other features as they were."""
+    n = 37
+    stage = FieldHead(rt, dtype, density="softplus", density_bias=0.25)
+    packed = rng.normal(0, 2, size=(n, 4)).astype(dtype)
+    wide = np.concatenate([packed[:, :1], rng.normal(size=(n, 5)).astype(dtype)], axis=1)
+    raw, density, colour = (rt.to_device(to_blocked(a)) for a in (packed, wide, packed[:, 1:]))
+    dsigma = rt.to_device(rng.normal(size=n).astype(dtype))
+    drgb = rt.to_device(rng.normal(size=(n, 3)).astype(dtype))
+    want_sigma, want_rgb = (a.get() for a in stage.forward(raw, n))
+    got_sigma, got_rgb = (a.get() for a in stage.forward(density, n, raw_colour=colour))
+    np.testing.assert_array_equal(got_sigma, want_sigma)
+    np.testing.assert_array_equal(got_rgb, want_rgb)
+    want = stage.backward(raw, dsigma, drgb).get()
+    d_colour = stage.backward_colour(colour, drgb, rt.empty(colour.shape, dtype)).get()
+    np.testing.assert_array_equal(d_colour, want[:, 1:])
+    previous = rng.normal(size=density.shape).astype(dtype)
+    d_density = stage.backward_density(density, dsigma, rt.to_device(previous),
+                                       accumulate=True).get()
+    np.testing.assert_allclose(d_density[:, 0], previous[:, 0] + want[:, 0],
+                               rtol=4 * np.finfo(dtype).eps, atol=0)
+    np.testing.assert_array_equal(d_density[:, 1:], previous[:, 1:])
