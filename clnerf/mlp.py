@@ -256,6 +256,7 @@ class MLPConfig:
     depth: int  # hidden layers (the output layer comes on top)
     n_out: int  # output features
     skip: int | None = None  # layer (1 <= skip <= depth) whose input is [h, network input]
+    n_extra: int = 0  # features of a second input the first layer reads beside x (no gradient)
     hidden_activation: str = "relu"  # act of the hidden layers
     output_activation: str = "none"  # act of the output layer
 
@@ -266,7 +267,7 @@ class MLPConfig:
         if self.skip is not None and not 1 <= self.skip <= self.depth:
             raise ValueError(f"skip must be None or in [1, {self.depth}], got {self.skip}")
         return [(self.n_in if layer == 0 else self.width,
-                 self.n_in if layer == self.skip else 0,
+                 self.n_in if layer == self.skip else (self.n_extra if layer == 0 else 0),
                  self.width if layer < self.depth else self.n_out)
                 for layer in range(self.depth + 1)]
 
@@ -302,7 +303,7 @@ class MLP:
         self.weight_grads = [self.rt.empty(w.shape, self.dtype) for w in self.weights]
         self.bias_grads = [self.rt.empty(b.shape, self.dtype) for b in self.biases]
         self._capacity = 0  # sample blocks the activation buffers hold
-        self._x = None  # the input of the last forward
+        self._x = self._extra = None  # the inputs of the last forward
 
     def _uniform(self, rng, bound: float, shape):
         return self.rt.to_device(rng.uniform(-bound, bound, shape).astype(self.dtype))
@@ -328,23 +329,37 @@ class MLP:
         self._input_grad = self.rt.empty((nb, self.config.n_in, BLOCK), self.dtype)
         self._capacity = nb
 
-    def forward(self, x, n: int):
+    def forward(self, x, n: int, extra=None):
         """Network output for n samples.
 
         Args:
             x: real [NB, n_in, 16] blocked; read again by :meth:`backward`, so
                 it must stay unchanged until then.
+            extra: real [NB, n_extra, 16] blocked, read by the first layer
+                beside x (only when config.n_extra > 0; e.g. a direction
+                encoding). It gets no gradient and must also stay unchanged.
         Returns:
             real [NB, n_out, 16] blocked, owned by the MLP (overwritten by the
             next forward).
         """
         nb = n_blocks(n)
         self._grow(nb)
-        self._x = x
+        if (extra is None) != (self.config.n_extra == 0):
+            raise ValueError(f"MLP: config.n_extra is {self.config.n_extra}, so the extra "
+                             f"input must be {'given' if self.config.n_extra else 'None'}")
+        self._x, self._extra = x, extra
         h = x
-        for layer, w, b, y in zip(self.layers, self.weights, self.biases, self._outputs):
-            h = layer.forward(h, w, b, n, x_skip=x if layer.n_skip else None, out=y[:nb])
+        for index, (layer, w, b, y) in enumerate(zip(self.layers, self.weights, self.biases,
+                                                     self._outputs)):
+            h = layer.forward(h, w, b, n, x_skip=self._skip_input(index), out=y[:nb])
         return h
+
+    def _skip_input(self, index: int):
+        """The second input of layer ``index``: the extra input for layer 0,
+        the network input for the skip layer, None for the others."""
+        if not self.layers[index].n_skip:
+            return None
+        return self._extra if index == 0 else self._x
 
     def backward(self, dy, n: int, need_dx: bool = False):
         """Parameter gradients (into :attr:`weight_grads` and :attr:`bias_grads`)
@@ -365,8 +380,9 @@ class MLP:
             g = layer.backward(
                 grad, self._outputs[index][:nb],
                 x if first else self._outputs[index - 1][:nb], self.weights[index], n,
-                x_skip=x if layer.n_skip else None,
-                need_dx=need_dx or not first, need_dx_skip=need_dx,
+                x_skip=self._skip_input(index),
+                # the extra input of the first layer never needs a gradient
+                need_dx=need_dx or not first, need_dx_skip=need_dx and not first,
                 # the first layer adds its dx to the skip layer's dx_skip
                 accumulate_dx=first and need_dx and self.config.skip is not None,
                 out=DenseGrads(input_grad if first else self._hidden_grads[index % 2][:nb],

@@ -297,14 +297,28 @@ def test_broken_kernel_is_caught(rt, rng, mutation):
 # -- the MLP ---------------------------------------------------------------------------
 
 
-def torch_mlp(mlp, x, activations):
-    """The same network in float64 torch, from the MLP's weights (as leaves)."""
+def torch_mlp(mlp, x, activations, extra=None):
+    """The same network in float64 torch, from the MLP's weights (as leaves);
+    ``extra`` is the first layer's second input."""
     params = [torch.tensor(a.get(), dtype=torch.float64, requires_grad=True)
               for pair in zip(mlp.weights, mlp.biases) for a in pair]
     h = x
-    for layer, (w, b), act in zip(mlp.layers, zip(params[::2], params[1::2]), activations):
-        h = reference.mlp_layer(torch.cat([h, x], 1) if layer.n_skip else h, w, b, act)
+    for index, (layer, w, b, act) in enumerate(zip(mlp.layers, params[::2], params[1::2],
+                                                   activations)):
+        second = extra if index == 0 else x
+        h = reference.mlp_layer(torch.cat([h, second], 1) if layer.n_skip else h, w, b, act)
     return h, params
+
+
+def assert_mlp_matches(mlp, y, dx, n, want, tol):
+    """Output, input gradient and every parameter gradient against ``want``
+    (torch tensors in that order), normwise relative to the largest entry."""
+    got = [from_blocked(y.get(), n), from_blocked(dx.get(), n)]
+    got += [g.get() for pair in zip(mlp.weight_grads, mlp.bias_grads) for g in pair]
+    assert len(got) == len(want) == 2 + 2 * len(mlp.layers)
+    for index, (a, b) in enumerate(zip(got, want)):
+        err = np.abs(a - b.numpy()).max() / np.abs(b.numpy()).max()
+        assert err <= tol, (index, err)
 
 
 @pytest.mark.parametrize("config,n", [
@@ -330,13 +344,26 @@ def test_mlp_matches_torch(rt, dtype, rng, config, n):
     # Normwise, relative to the largest entry: through depth + 1 layers each
     # float32 layer adds ~4 (sqrt(width) + 4) eps32 of its magnitude (~3e-6).
     tol = F64_TOL if dtype == np.float64 else 1e-4
-    got = [from_blocked(y.get(), n), from_blocked(dx.get(), n)]
-    got += [g.get() for pair in zip(mlp.weight_grads, mlp.bias_grads) for g in pair]
-    want = [y_t.detach()] + list(grads)
-    assert len(got) == len(want) == 2 + 2 * (config.depth + 1)
-    for index, (a, b) in enumerate(zip(got, want)):
-        err = np.abs(a - b.numpy()).max() / np.abs(b.numpy()).max()
-        assert err <= tol, (index, err)
+    assert_mlp_matches(mlp, y, dx, n, [y_t.detach()] + list(grads), tol)
+
+
+def test_mlp_extra_input_of_the_first_layer(rt, dtype, rng):
+    """n_extra: the first layer reads [x, extra]; extra gets no gradient."""
+    config = MLPConfig(16, 24, 2, 3, n_extra=16, output_activation="none")
+    n = 45
+    mlp = MLP(rt, dtype, config, seed=5)
+    x, extra = (rng.normal(size=(n, 16)).astype(dtype) for _ in range(2))
+    dy = rng.normal(size=(n, 3)).astype(dtype)
+    y = mlp.forward(rt.to_device(to_blocked(x)), n, extra=rt.to_device(to_blocked(extra)))
+    dx = mlp.backward(rt.to_device(to_blocked(dy)), n, need_dx=True)
+    x_t = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+    activations = [config.hidden_activation] * config.depth + [config.output_activation]
+    y_t, params = torch_mlp(mlp, x_t, activations, torch.tensor(extra, dtype=torch.float64))
+    grads = torch.autograd.grad(y_t, [x_t] + params, torch.tensor(dy, dtype=torch.float64))
+    tol = F64_TOL if dtype == np.float64 else 1e-4  # as in test_mlp_matches_torch
+    assert_mlp_matches(mlp, y, dx, n, [y_t.detach()] + list(grads), tol)
+    with pytest.raises(ValueError, match="extra"):
+        mlp.forward(rt.to_device(to_blocked(x)), n)
 
 
 def test_mlp_parameters_and_init(rt):
