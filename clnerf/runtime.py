@@ -6,6 +6,17 @@ files in ``kernels/`` are built on first use with ``common.h`` prepended and
 each ``cl.Kernel`` is created once (pyopencl's ``prg.name`` makes a new Kernel
 object on every access, and PoCL does not cache builds in memory).
 
+float32 programs are built with ``-cl-denorms-are-zero`` (flush denormals to
+zero). PoCL keeps IEEE gradual underflow by default, and on the CPUs here every
+operation that reads or writes a denormal float costs a microcode assist: with
+values in the denormal range (transmittance behind an opaque surface,
+gradients behind it) a dense-layer backward ran ~75x slower, Adam ~35x and
+compositing ~7x (tests/test_denormals.py). Flushed, a float32 result loses at
+most the smallest normal float (1.2e-38) in absolute terms. float64 programs
+are not flushed (PoCL would flush them too, through the same MXCSR bits): they
+are the checking path and keep full IEEE semantics. The option is a hint in
+OpenCL, so another driver may keep denormals; the results are right either way.
+
 Device choice, in order: an explicit ``device`` spec, the ``PYOPENCL_CTX``
 environment variable, then the first CPU device of any platform (PoCL on a
 machine without a GPU driver), then the first device of any kind.
@@ -33,6 +44,9 @@ NO_PLATFORM_HINT = (
     "with `pip install 'pyopencl[pocl]'` (it brings pocl-binary-distribution), "
     "or your GPU vendor's OpenCL driver."
 )
+
+
+FLUSH_DENORMALS = "-cl-denorms-are-zero"  # float32 builds (see the module doc)
 
 
 def kernel_dir() -> Path:
@@ -167,10 +181,13 @@ class Runtime:
     Args:
         device: a device spec for :func:`select_device`, a ``cl.Device``, or None.
         profiling: create the queue with profiling enabled (for benchmarks).
+        flush_denormals: build float32 programs with ``-cl-denorms-are-zero``
+            (see the module doc); float64 programs never are.
     """
 
-    def __init__(self, device=None, profiling: bool = False):
+    def __init__(self, device=None, profiling: bool = False, flush_denormals: bool = True):
         self.device = device if isinstance(device, cl.Device) else select_device(device)
+        self.flush_denormals = flush_denormals
         self.context = cl.Context([self.device])
         props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
         self.queue = cl.CommandQueue(self.context, properties=props)
@@ -192,6 +209,8 @@ class Runtime:
         opts = [f"-DREAL={real}"]
         if real == "double":
             opts.append("-DREAL_IS_DOUBLE")
+        elif self.flush_denormals:
+            opts.append(FLUSH_DENORMALS)
         for key, value in sorted((defines or {}).items()):
             if value is True:
                 opts.append(f"-D{key}")

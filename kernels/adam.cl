@@ -8,7 +8,21 @@
  * and the bias corrections in double precision (1 - beta cancels badly in
  * float32 for beta near 1: 1 - 0.999f is 0.001 to only 1.3e-5) and passes
  * them, the learning rate included, as arguments each step.
+ *
+ * g is clamped to +-GRAD_MAX (2^60 in float32, 2^500 in float64) so that g^2
+ * cannot overflow: unclamped, a float32 gradient above 1.8e19 made v = inf,
+ * a zero step, and on the next step v + (1 - beta2) (g^2 - v) = inf - inf =
+ * NaN in the parameter (tests/test_numerics_mlp_adam.py). Adam's step is
+ * invariant to the scale of the gradients, so the clamp changes the result
+ * only where gradients beyond 2^60 differ among themselves; an infinite
+ * gradient becomes a step of at most lr. A NaN gradient stays NaN.
  */
+
+#ifdef REAL_IS_DOUBLE
+#define GRAD_MAX 0x1p500
+#else
+#define GRAD_MAX 0x1p60f
+#endif
 
 /* param, grad, m, v: real [n], flat views of one parameter tensor, its
  * gradient and its two moment estimates. */
@@ -24,7 +38,8 @@ __kernel void adam_step(const int n,
     const int i = get_global_id(0);
     if (i >= n)
         return;
-    const real g = grad[i] + weight_decay * param[i];
+    const real g_raw = grad[i] + weight_decay * param[i];
+    const real g = fabs(g_raw) > GRAD_MAX ? copysign((real)GRAD_MAX, g_raw) : g_raw;
     const real m_i = m[i] + one_minus_beta1 * (g - m[i]);
     const real v_i = v[i] + one_minus_beta2 * (g * g - v[i]);
     m[i] = m_i;
