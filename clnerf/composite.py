@@ -10,6 +10,13 @@ For the samples ``i`` of one ray, with ``dt_i = t_end_i - t_start_i``::
 The backward uses the division-free form
 ``dL/dsigma_k = dt_k (T_{k+1} g_k - S_k)`` with ``S_k`` a suffix sum taken in a
 reverse sweep (see the kernel file for the derivation).
+
+Early ray termination: ``Composite(rt, dtype, TRANSMITTANCE_STOP=1e-4)``
+builds a variant in which a ray stops before its first sample with
+``T_i < T_stop``, treating the rest as empty: each colour channel is then off
+by less than ``T_stop * max(max_i rgb_i, background)``, the opacity by less
+than ``T_stop``; its backward is the exact gradient of that stopped forward.
+The default build stops nowhere.
 """
 
 from __future__ import annotations

@@ -29,3 +29,7 @@ class DeviceError(ClnerfError):
 
 class BuildError(ClnerfError):
     """An OpenCL program failed to build; the message carries the build log."""
+
+
+class NumericalError(ClnerfError):
+    """Training produced non-finite values; the message names the stage."""

@@ -1,13 +1,16 @@
 """Volume rendering of ray batches through a field, forward and backward.
 
     origins, directions --clip to box--> [t_near, t_far]
-        --stratified samples--> packed intervals --midpoints--> positions
+        --stratified samples, or marching through an occupancy grid-->
+        packed intervals --midpoints--> positions
         --field--> (sigma, rgb) --composite--> (color, opacity, depth)
 
-Every stage runs on the device; nothing is read back. The network runs over
-the sampler's whole capacity (R * n_samples slots): slots past the packed
-total hold zero positions and are never composited, so no count needs to come
-back to the host before the network is launched.
+Every stage runs on the device. Without a grid, nothing is read back: the
+network runs over the sampler's whole capacity (R * n_samples slots), slots
+past the packed total hold zero positions and are never composited. With a
+grid, the number of samples varies with the scene, so the renderer reads the
+packed total S back once per batch (one int) and runs the network over S
+rounded up to a multiple of 16.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .blocked import BLOCK, n_blocks
 from .composite import Composite
 from .rays import Rays
 from .sampling import PackedSamples, Sampler
@@ -31,34 +35,56 @@ class SceneBounds:
 
 
 class Renderer:
-    """Renders ray batches through ``field`` with ``n_samples`` per ray.
+    """Renders ray batches through ``field``.
+
+    Without ``grid``: ``n_samples`` stratified samples per ray. With an
+    :class:`clnerf.occupancy.OccupancyGrid`: samples every ``grid.step_size``
+    in the grid's occupied cells (:meth:`Sampler.march`), at most
+    ``max_samples`` per ray; the sample buffers start at ``n_samples`` slots
+    per ray and double whenever a batch fills them (that batch is marched
+    again), so no batch loses samples to the capacity.
+
+    ``transmittance_stop`` (e.g. 1e-4) builds the compositing with early ray
+    termination (see :mod:`clnerf.composite` for its error bound); None
+    composites every sample.
 
     Buffers are sized on the first batch and reused while the batch size
     stays the same (a training loop allocates nothing per step).
     """
 
-    def __init__(self, rt, dtype, field, bounds: SceneBounds, n_samples: int):
+    def __init__(self, rt, dtype, field, bounds: SceneBounds, n_samples: int, grid=None,
+                 max_samples: int = 1024, transmittance_stop: float | None = None):
         self.rt, self.field, self.bounds, self.n_samples = rt, field, bounds, n_samples
+        self.grid, self.max_samples = grid, max_samples
         self.rays = Rays(rt, dtype)
         self.sampler = Sampler(rt, dtype)
-        self.composite = Composite(rt, dtype)
+        stop = {"TRANSMITTANCE_STOP": transmittance_stop} if transmittance_stop else {}
+        self.composite = Composite(rt, dtype, **stop)
         self.dtype = self.composite.dtype
+        self.n_evaluated = 0  # samples the field ran over in the last forward
         self._n_rays = -1
 
-    def _buffers(self, n_rays: int):
-        if n_rays == self._n_rays:
-            return
-        capacity = n_rays * self.n_samples
-        empty, zeros = self.rt.empty, self.rt.zeros
-        self._samples = PackedSamples.empty(self.rt, n_rays, capacity, self.dtype)
+    def _ray_buffers(self, n_rays: int):
+        """Per-ray buffers, and sample buffers of n_samples slots per ray."""
+        empty = self.rt.empty
         self._bounds = (empty(n_rays, self.dtype), empty(n_rays, self.dtype))
         self._outputs = (empty((n_rays, 3), self.dtype), empty(n_rays, self.dtype),
                          empty(n_rays, self.dtype))
-        # dsigma: real [C]; drgb: real [C, 3]; unused output gradients: real [R]
-        self._dsigma, self._drgb = empty(capacity, self.dtype), empty((capacity, 3), self.dtype)
-        self._no_grad = zeros(n_rays, self.dtype)
-        self._points = None
+        # unused output gradients: real [R]
+        self._no_grad = self.rt.zeros(n_rays, self.dtype)
         self._n_rays = n_rays
+        self._sample_buffers(n_rays * self.n_samples)
+
+    def _sample_buffers(self, capacity: int):
+        """Buffers of C = capacity sample slots."""
+        empty = self.rt.empty
+        self._samples = PackedSamples.empty(self.rt, self._n_rays, capacity, self.dtype)
+        # positions, directions: real [NB, 3, 16], NB = ceil(C / 16)
+        points = (n_blocks(capacity), 3, BLOCK)
+        self._points = (empty(points, self.dtype), empty(points, self.dtype))
+        # dsigma: real [C]; drgb: real [C, 3]
+        self._dsigma, self._drgb = empty(capacity, self.dtype), empty((capacity, 3), self.dtype)
+        self._capacity = capacity
 
     def forward(self, origins, directions, background, seed: int = 0, step: int = 0,
                 jitter: bool = False):
@@ -68,35 +94,58 @@ class Renderer:
             origins, directions: real [R, 3] (unit directions, world units).
             background: real [3] or [R, 3].
             seed, step: key of the sample jitter (training); jitter False
-                samples the midpoints of n_samples equal strata.
+                samples the midpoints of n_samples equal strata, or marches
+                from t_near with a grid.
         Returns:
             (color real [R, 3], opacity real [R], depth real [R]), owned by
             the renderer (overwritten by the next forward).
         """
         n_rays = origins.shape[0]
-        self._buffers(n_rays)
+        if n_rays != self._n_rays:
+            self._ray_buffers(n_rays)
         b = self.bounds
         t_near, t_far = self.rays.clip_to_box(origins, directions, b.aabb, b.near, b.far,
                                               out=self._bounds)
-        samples = self.sampler.stratified(t_near, t_far, self.n_samples, seed, step, jitter,
-                                          out=self._samples)
-        self._points = self.sampler.points(samples, origins, directions, b.aabb,
-                                           out=self._points)
-        capacity = n_rays * self.n_samples
-        sigma, rgb = self.field.forward(*self._points, capacity)
+        if self.grid is None:
+            samples = self.sampler.stratified(t_near, t_far, self.n_samples, seed, step, jitter,
+                                              out=self._samples)
+            n = self._capacity
+        else:
+            samples, n = self._march(origins, directions, t_near, t_far, seed, step, jitter)
+        blocks = n_blocks(n)
+        positions, sample_directions = self.sampler.points(
+            samples.first(n), origins, directions, b.aabb,
+            out=(self._points[0][:blocks], self._points[1][:blocks]))
+        sigma, rgb = self.field.forward(positions, sample_directions, n)
+        self.n_evaluated = n
         self._saved = (sigma, rgb, samples.t_starts, samples.t_ends, samples.packed_info,
                        background)
         return self.composite.forward(*self._saved, out=self._outputs)
 
+    def _march(self, origins, directions, t_near, t_far, seed, step, jitter):
+        """Marched samples of the batch and the number of slots the network
+        runs over: the total S (read back) rounded up to a multiple of 16.
+        A batch that fills the buffers doubles them and is marched again."""
+        while True:
+            samples = self.sampler.march(origins, directions, t_near, t_far, self.grid,
+                                         self.grid.step_size, self.max_samples, seed, step,
+                                         jitter, out=self._samples)
+            total = int(samples.total.get()[0])  # the batch's one host read
+            most = self._n_rays * self.max_samples  # no batch needs more
+            if total < self._capacity or self._capacity >= most:
+                return samples, min(self._capacity, max(BLOCK, -(-total // BLOCK) * BLOCK))
+            self._sample_buffers(min(2 * self._capacity, most))
+
     def backward(self, dcolor):
         """Field parameter gradients from dcolor real [R, 3] of the last forward."""
-        capacity = self._n_rays * self.n_samples
+        n = self.n_evaluated
+        dsigma, drgb = self._dsigma[:n], self._drgb[:n]
         # Slots no ray covers receive no gradient from compositing: clear them.
-        self._dsigma.fill(0)
-        self._drgb.fill(0)
-        dsigma, drgb, _ = self.composite.backward(*self._saved, dcolor, self._no_grad,
-                                                  self._no_grad, out=(self._dsigma, self._drgb))
-        self.field.backward(dsigma, drgb, capacity)
+        dsigma.fill(0)
+        drgb.fill(0)
+        self.composite.backward(*self._saved, dcolor, self._no_grad, self._no_grad,
+                                out=(dsigma, drgb))
+        self.field.backward(dsigma, drgb, n)
 
 
 def chunked(n: int, chunk: int):

@@ -1,5 +1,6 @@
-"""Sampling stage: stratified samples along clipped rays, packed per ray
-(``kernels/sampling.cl``).
+"""Sampling stage: stratified samples along clipped rays, or fixed-step
+samples in the occupied cells of an occupancy grid (:meth:`Sampler.march`),
+packed per ray (``kernels/sampling.cl``).
 
 The samples of ray r are entries ``start_r .. start_r + count_r - 1`` of the
 per-sample arrays, ``packed_info[r] = (start_r, count_r)`` (the nerfacc
@@ -51,9 +52,15 @@ class PackedSamples:
                    rt.empty(capacity, dtype), rt.empty(capacity, np.int32),
                    rt.empty(1, np.int32))
 
+    def first(self, n: int) -> "PackedSamples":
+        """The same samples with capacity n (the first n slots; n >= total)."""
+        return PackedSamples(self.packed_info, self.t_starts[:n], self.t_ends[:n],
+                             self.ray_indices[:n], self.total)
+
 
 class Sampler(Stage):
-    """Kernels of ``sampling.cl``: packing scan, stratified samples, points."""
+    """Kernels of ``sampling.cl``: packing scan, stratified and marched
+    samples, points."""
 
     kernel_file = "sampling.cl"
 
@@ -88,6 +95,68 @@ class Sampler(Stage):
                        philox_key(seed), np.uint32(step), t_near, t_far,
                        samples.packed_info, samples.t_starts, samples.t_ends,
                        samples.ray_indices)
+        return samples
+
+    def march(self, origins, directions, t_near, t_far, grid, step_size: float,
+              max_samples: int = 1024, seed: int = 0, step: int = 0, jitter: bool = True,
+              out=None) -> PackedSamples:
+        """Fixed-step samples of each ray in the occupied cells of ``grid``.
+
+        Ray r marches from ``t0 = t_near + u * step_size`` (u uniform in
+        [0, 1) from Philox keyed by ``seed`` at counter (r, 0, step, stream);
+        u = 0 without jitter). Candidate k is the interval::
+
+            [t0 + k step_size, t0 + (k + 1) step_size],   taken while it ends by t_far,
+
+        and it is kept when the grid cell of its midpoint is occupied. Empty
+        blocks of the grid's coarse level are jumped over (a DDA step to the
+        block's exit, less one step of margin, which keeps exactly the samples
+        of testing every k); inside occupied blocks candidates are tested one
+        by one (cheaper than a DDA with a few steps per cell). A fixed
+        step, not one growing with distance (a cone-angle step): the scene box
+        of NeRF-synthetic scenes is small enough that rays need at most
+        ``diagonal / step_size`` steps.
+
+        Caps: a ray keeps its first (nearest) ``max_samples`` samples. Slots
+        end at the capacity C of ``out`` (default R * max_samples, which no
+        ray set can pass): a ray whose samples would go past slot C keeps
+        those below it, later rays keep none, and ``packed_info`` and
+        ``total[0] = min(S, C)`` say what was kept.
+
+        Counts pass -> :meth:`pack` -> the same march again writing the
+        samples; nothing is read back.
+
+        origins, directions: real [R, 3] (world units); t_near, t_far: real
+        [R] from :meth:`Rays.clip_to_box`; grid: an
+        :class:`clnerf.occupancy.OccupancyGrid` (its ``aabb``, ``resolution``,
+        ``cells_per_unit``, ``block_resolution``, ``block_size``, ``bitfield``:
+        uint32 [ceil(G^3 / 32)] and ``block_bitfield``: uint32 [ceil(B^3 / 32)]).
+        """
+        self.check_dtype(origins=origins, directions=directions, t_near=t_near, t_far=t_far)
+        n_rays = t_near.shape[0]
+        diagonal = float(np.linalg.norm(np.subtract(grid.aabb[3:], grid.aabb[:3])))
+        if not (step_size > 0 and diagonal / step_size < 2**30) or max_samples < 1:
+            raise ValueError(f"march: need 0 < step_size, box diagonal / step_size < 2^30 "
+                             f"and max_samples >= 1, got step_size={step_size}, "
+                             f"max_samples={max_samples}")
+        if out is None and n_rays * max_samples >= 2**31:
+            raise ValueError("march: R * max_samples slots would pass 2^31; pass out=")
+        samples = out or PackedSamples.empty(self.rt, n_rays, n_rays * max_samples, self.dtype)
+        if samples.packed_info.shape != (n_rays, 2):
+            raise ValueError(f"march: out needs packed_info [{n_rays}, 2]")
+        capacity = samples.t_starts.shape[0]
+        args = (np.int32(n_rays), origins, directions, t_near, t_far,
+                real3(grid.aabb[:3], self.real), real3(grid.cells_per_unit, self.real),
+                real3(grid.block_size, self.real), np.int32(grid.resolution),
+                np.int32(grid.block_resolution), self.dtype.type(step_size),
+                np.int32(max_samples), np.int32(jitter), philox_key(seed), np.uint32(step),
+                grid.bitfield, grid.block_bitfield)
+        self.rt.launch(self.kernel("march_counts"), n_rays, LOCAL_SIZE, *args,
+                       samples.packed_info)
+        self.pack(samples.packed_info, samples.total)
+        self.rt.launch(self.kernel("march_samples"), n_rays, LOCAL_SIZE, *args,
+                       np.int32(capacity), samples.packed_info, samples.t_starts,
+                       samples.t_ends, samples.ray_indices, samples.total)
         return samples
 
     def pack(self, packed_info, total):

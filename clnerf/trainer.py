@@ -93,6 +93,29 @@ class Trainer:
         self.optimizer.step(self.schedule(self.step_count))
         self.step_count += 1
 
+    def diagnose(self) -> str:
+        """Name the first stage of the last step whose output is not finite.
+
+        Reads back (waits for the queue) the buffers the step left behind, in
+        the order the step made them: parameters, sample positions, field
+        density and colour, rendered colour, loss, parameter gradients.
+        """
+        params = self.field.parameters()
+        checks = [(f"parameter {k} (before the step)", p) for k, (p, _) in enumerate(params)]
+        renderer = self.renderer
+        sigma, rgb = renderer._saved[:2]
+        checks += [("sample positions (sampling)", renderer._points[0]),
+                   ("field density sigma", sigma), ("field colour rgb", rgb),
+                   ("rendered colour (compositing)", renderer._outputs[0]),
+                   ("loss", self._loss)]
+        checks += [(f"gradient of parameter {k} (backward)", g) for k, (_, g) in enumerate(params)]
+        for name, buffer in checks:
+            values = buffer.get()
+            if not np.isfinite(values).all():
+                bad = int(np.size(values) - np.isfinite(values).sum())
+                return f"{name}: {bad} of {np.size(values)} values are not finite"
+        return "every buffer of the step is finite"
+
     def last_loss(self) -> tuple[float, float]:
         """(loss, mse) of the last step (waits for the queue)."""
         loss, mse = self._loss.get()

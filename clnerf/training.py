@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .errors import DataError
+from .errors import DataError, NumericalError
 from .metrics import psnr, psnr_from_mse, ssim
 from .renderer import Renderer, SceneBounds, render_image
 from .trainer import TrainConfig, Trainer
@@ -147,9 +147,10 @@ class Run:
                 loss, mse = trainer.last_loss()  # waits for the step
                 self.train_seconds += time.perf_counter() - t0
                 if not np.isfinite(loss):
-                    raise FloatingPointError(
-                        f"loss became {loss} at step {trainer.step_count}; the last good "
-                        f"checkpoint is {self.out / 'checkpoint.npz'}")
+                    raise NumericalError(
+                        f"training diverged at step {trainer.step_count}: loss {loss}; first "
+                        f"non-finite stage: {trainer.diagnose()}. The last good checkpoint "
+                        f"is {self.out / 'checkpoint.npz'}")
                 if trainer.step_count % options.log_every == 0:
                     self.log({"kind": "train", "step": trainer.step_count,
                               "seconds": round(self.train_seconds, 3), "loss": loss,

@@ -46,6 +46,8 @@ typedef CLNERF_CAT(REAL, 16) real16;
 
 #define PHILOX_STREAM_PIXEL_PICK 1u    /* rays.cl: training pixel picks */
 #define PHILOX_STREAM_SAMPLE_JITTER 2u /* sampling.cl: stratified jitter */
+#define PHILOX_STREAM_MARCH_JITTER 3u  /* sampling.cl: ray-marching start offset */
+#define PHILOX_STREAM_OCCUPANCY 4u     /* occupancy.cl: cell picks and jitter */
 
 /* Ten rounds of: (c0, c1, c2, c3) <- (hi(M1 c2) ^ c1 ^ k0, lo(M1 c2),
  * hi(M0 c0) ^ c3 ^ k1, lo(M0 c0)) with (k0, k1) += (W0, W1) after each,
@@ -82,3 +84,23 @@ inline uint philox_below(uint2 bits, uint n)
     return (uint)((hi + lo) >> 32);
 }
 /* ---- end of Philox4x32-10 ---- */
+
+/* ---- Occupancy grid layout (occupancy.cl writes it, sampling.cl reads it) ----
+ * A G^3 grid over the scene box; cell (i, j, k), i along x, has the flat index
+ * c = (i G + j) G + k, and its occupancy is bit c % 32 of word c / 32 of a
+ * uint bitfield of ceil(G^3 / 32) words (bits past G^3 are 0). A coarse level
+ * of B^3 blocks, B = ceil(G / OCCUPANCY_BLOCK), is laid out the same way: cell
+ * (i, j, k) lies in block (i, j, k) / OCCUPANCY_BLOCK, occupied iff any of its
+ * cells is. */
+#define OCCUPANCY_BLOCK 8 /* cells along each side of a coarse block */
+
+inline uint occupancy_cell_index(int3 cell, int resolution)
+{
+    return ((uint)cell.x * resolution + cell.y) * resolution + cell.z;
+}
+
+inline bool occupancy_bit(__global const uint* bitfield, uint cell)
+{
+    return (bitfield[cell >> 5] >> (cell & 31u)) & 1u;
+}
+/* ---- end of occupancy grid layout ---- */

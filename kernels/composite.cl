@@ -13,13 +13,58 @@
  *
  * A sample with dt = 0 contributes nothing (x = 0 even when sigma = +inf).
  * No cumulative product of (1 - alpha), no division by T, no epsilon.
+ *
+ * Early ray termination (build with -DTRANSMITTANCE_STOP=T_stop, e.g. 1e-4):
+ * a ray stops before the first sample i with T_i < T_stop, i.e. with
+ * tau_i > -log(T_stop), as if its samples from i on were empty. The samples
+ * dropped would add sum_{j>=i} w_j c_j + T_N bg, the kept ones add T_i bg,
+ * both in [0, T_i max(c, bg)], so each colour channel is off by less than
+ * T_stop max(max_j c_j, bg) and the opacity by less than T_stop (the depth by
+ * less than T_stop t_far). The backward is the exact gradient of the stopped
+ * forward: dropped samples get zero gradients. Without the define (the
+ * default) nothing stops.
+ *
+ * tau is a compensated (Neumaier) sum: a plain float32 running sum of many
+ * similar optical depths rounds the same way at every step, and 4095 steps
+ * of 69/4095 were off by ~1e-3 in tau, hence ~1e-3 relative in every T
+ * behind them (tests/test_numerics_composite.py); compensated, tau carries
+ * about one rounding whatever the number of samples.
  */
 
+/* Optical depths above this are opaque in any precision (exp(-1e4) is 0 even
+ * in float64), so the clamp changes no result but keeps tau finite: an
+ * opaque +inf (or a sigma dt that overflows) cannot make the compensated sum
+ * inf - inf = NaN. A NaN density stays NaN. */
+#define OPTICAL_DEPTH_MAX ((real)1e4)
+
+/* Neumaier's compensated summation of non-negative terms: after each call
+ * *sum + *comp is the sum of the terms so far to about one rounding. */
+inline void compensated_add(real *sum, real *comp, const real x)
+{
+    const real t = *sum + x;
+    *comp += *sum >= x ? (*sum - t) + x : (x - t) + *sum;
+    *sum = t;
+}
+
+#ifdef TRANSMITTANCE_STOP
+/* Whether a ray whose optical depth so far is tau stops: T = exp(-tau) < T_stop. */
+inline bool transmittance_negligible(const real tau)
+{
+    return tau > -log((real)TRANSMITTANCE_STOP);
+}
+#else
+inline bool transmittance_negligible(const real tau)
+{
+    return false;
+}
+#endif
+
 /* x = sigma dt, defined as 0 for an empty interval so that inf * 0 cannot
- * produce a NaN. */
+ * produce a NaN, and at most OPTICAL_DEPTH_MAX. */
 inline real optical_depth(const real sigma, const real dt)
 {
-    return dt > (real)0 ? sigma * dt : (real)0;
+    const real x = dt > (real)0 ? sigma * dt : (real)0;
+    return x > OPTICAL_DEPTH_MAX ? OPTICAL_DEPTH_MAX : x;
 }
 
 /* Forward: one work-item per ray.
@@ -45,16 +90,17 @@ __kernel void composite_forward(const int n_rays,
     const int start = packed_info[2 * r];
     const int end = start + packed_info[2 * r + 1];
 
-    real tau = 0, c0 = 0, c1 = 0, c2 = 0, d = 0;
-    for (int i = start; i < end; ++i) {
+    real tau_sum = 0, tau_comp = 0, c0 = 0, c1 = 0, c2 = 0, d = 0;
+    for (int i = start; i < end && !transmittance_negligible(tau_sum + tau_comp); ++i) {
         const real x = optical_depth(sigma[i], t_end[i] - t_start[i]);
-        const real w = exp(-tau) * -expm1(-x);
+        const real w = exp(-(tau_sum + tau_comp)) * -expm1(-x);
         c0 += w * rgb[3 * i];
         c1 += w * rgb[3 * i + 1];
         c2 += w * rgb[3 * i + 2];
         d += w * (real)0.5 * (t_start[i] + t_end[i]);
-        tau += x;
+        compensated_add(&tau_sum, &tau_comp, x);
     }
+    const real tau = tau_sum + tau_comp;
     const real t_left = exp(-tau);
     const __global real *bg = background + r * bg_stride;
     color[3 * r] = c0 + t_left * bg[0];
@@ -76,7 +122,8 @@ __kernel void composite_forward(const int n_rays,
  * S_k is accumulated as a true suffix sum in a reverse sweep. The exclusive
  * prefix tau_k is needed in that reverse order, so a first forward sweep
  * writes it into dsigma (used as scratch), which the reverse sweep then
- * overwrites with the gradient.
+ * overwrites with the gradient. With early termination both sweeps end at
+ * the ray's stop sample, and the samples from there on get zeros.
  *
  * dcolor: real [R, 3];  dopacity, ddepth: real [R]
  * dsigma: real [S];  drgb: real [S, 3]
@@ -106,16 +153,26 @@ __kernel void composite_backward(const int n_rays,
     const real dc0 = dcolor[3 * r], dc1 = dcolor[3 * r + 1], dc2 = dcolor[3 * r + 2];
     const real dop = dopacity[r], ddep = ddepth[r];
 
-    real tau = 0;
+    real tau_sum = 0, tau_comp = 0;
+    int stop = end; /* the first sample dropped by early termination */
     for (int i = start; i < end; ++i) {
-        dsigma[i] = tau;
-        tau += optical_depth(sigma[i], t_end[i] - t_start[i]);
+        if (transmittance_negligible(tau_sum + tau_comp)) {
+            stop = i;
+            break;
+        }
+        dsigma[i] = tau_sum + tau_comp;
+        compensated_add(&tau_sum, &tau_comp, optical_depth(sigma[i], t_end[i] - t_start[i]));
+    }
+    const real tau = tau_sum + tau_comp;
+    for (int i = stop; i < end; ++i) {
+        dsigma[i] = 0;
+        drgb[3 * i] = drgb[3 * i + 1] = drgb[3 * i + 2] = 0;
     }
 
     const real t_left = exp(-tau);
     const __global real *bg = background + r * bg_stride;
     real suffix = t_left * (dc0 * bg[0] + dc1 * bg[1] + dc2 * bg[2]);
-    for (int i = end - 1; i >= start; --i) {
+    for (int i = stop - 1; i >= start; --i) {
         const real dt = t_end[i] - t_start[i];
         const real x = optical_depth(sigma[i], dt);
         const real tau_i = dsigma[i];

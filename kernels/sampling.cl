@@ -189,3 +189,174 @@ __kernel void sample_points(const int n_padded, __global const int* total,
     sample_directions[BLOCKED_INDEX(s, 1, 3)] = d.y;
     sample_directions[BLOCKED_INDEX(s, 2, 3)] = d.z;
 }
+
+/* ---- ray marching through an occupancy grid ----------------------------
+ *
+ * Ray r marches from t0 = t_near + offset * step, offset uniform in [0, 1)
+ * from Philox at counter (r, 0, rng_step, stream) (0 without jitter), in
+ * fixed steps: candidate k is the interval [t0 + k step, t0 + (k + 1) step],
+ * taken while it ends by t_far, and kept when the grid cell holding its
+ * midpoint m_k is occupied, until max_kept samples are kept:
+ *   cell(p) = clamp(floor((p - box_min) * cells_per_unit), 0, G - 1),
+ *   p = o + d m_k,  m_k = (t_start + t_end) / 2.
+ * Candidates in an empty cell of an occupied block are stepped over one by
+ * one (with several steps per cell that is cheaper here than a DDA). In an
+ * empty block the march jumps (a DDA step) towards the first candidate whose
+ * midpoint lies past the block's exit t_exit, less one step of margin, so
+ * that no rounding in t_exit can skip a candidate the cell test would keep:
+ * the kept samples are exactly those of testing every k.
+ *
+ * Contraction of a * b + c into an fma is off here, so the march is IEEE
+ * arithmetic operation by operation and a host reference can repeat it
+ * exactly (the candidates' t and cells included). */
+#pragma OPENCL FP_CONTRACT OFF
+
+/* The grid and the march step, as the kernels receive them. */
+typedef struct {
+    real3 box_min, cells_per_unit; /* cells_per_unit = G / (max - min) */
+    real3 block_size;              /* OCCUPANCY_BLOCK (max - min) / G */
+    int resolution, block_resolution;
+    real step, inv_step;
+} March;
+
+/* A ray with what finding a block's exit needs: 1 / d (+inf where d = 0) and
+ * the side of a block it leaves by, ahead = 1 for d >= 0, 0 for d < 0. */
+typedef struct {
+    real3 o, d, inv_d, ahead;
+} Ray;
+
+inline real inverse_or_inf(real d)
+{
+    return d == 0 ? INFINITY : 1 / d;
+}
+
+inline Ray make_ray(real3 o, real3 d)
+{
+    const Ray ray = {o, d,
+                     (real3)(inverse_or_inf(d.x), inverse_or_inf(d.y), inverse_or_inf(d.z)),
+                     (real3)(d.x >= 0, d.y >= 0, d.z >= 0)};
+    return ray;
+}
+
+/* The candidate index to test after candidate k found `block` empty: one
+ * before the first candidate whose midpoint is past the block's exit t_exit
+ * (or past t_far), and at least k + 1. t_exit is the nearest crossing of the
+ * block's three faces ahead: (face - o) / d, +inf where d = 0 (a NaN of
+ * 0 * inf, a ray on a face it runs along, is dropped by fmin). */
+inline int skip_empty_block(int k, int3 block, const Ray* ray, real t0, real t_far,
+                            const March* m)
+{
+    const real3 corner = (real3)((real)block.x, (real)block.y, (real)block.z) + ray->ahead;
+    const real3 t = (m->box_min + corner * m->block_size - ray->o) * ray->inv_d;
+    const real t_exit = fmin(fmin(fmin(t.x, t.y), t.z), t_far);
+    const real first_past = ceil((t_exit - t0) * m->inv_step - (real)0.5);
+    return max(k + 1, (int)first_past - 1);
+}
+
+/* March one ray (see above) and return the number of samples kept, at most
+ * max_kept; when `write`, sample j goes to slot start + j of t_starts,
+ * t_ends (real [C]) and ray_indices (int32 [C]). A candidate in the empty
+ * block just jumped from (the margin) steps on without a new jump. */
+inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kept,
+                     const March* m, __global const uint* cells,
+                     __global const uint* blocks, const bool write, int start,
+                     __global real* t_starts, __global real* t_ends,
+                     __global int* ray_indices)
+{
+    int kept = 0;
+    int3 skipped = (int3)(-1);
+    for (int k = 0; kept < max_kept;) {
+        const real t_start = t0 + (real)k * m->step;
+        const real t_end = t0 + (real)(k + 1) * m->step;
+        if (!(t_end <= t_far))
+            break;
+        const real3 p = ray->o + ray->d * ((t_start + t_end) * (real)0.5);
+        const real3 q = clamp(floor((p - m->box_min) * m->cells_per_unit), (real)0,
+                              (real)(m->resolution - 1));
+        const int3 cell = convert_int3(q), block = cell / OCCUPANCY_BLOCK;
+        if (!all(block == skipped)
+            && !occupancy_bit(blocks, occupancy_cell_index(block, m->block_resolution))) {
+            skipped = block;
+            k = skip_empty_block(k, block, ray, t0, t_far, m);
+            continue;
+        }
+        if (occupancy_bit(cells, occupancy_cell_index(cell, m->resolution))) {
+            if (write) {
+                t_starts[start + kept] = t_start;
+                t_ends[start + kept] = t_end;
+                ray_indices[start + kept] = index;
+            }
+            ++kept;
+        }
+        ++k;
+    }
+    return kept;
+}
+
+/* Where ray r's march starts: t_near + offset step (see above). */
+inline real march_start(int ray, real t_near, real step, int jitter, uint2 key,
+                        uint rng_step)
+{
+    if (!jitter)
+        return t_near;
+    const uint4 bits = philox4x32_10(
+        (uint4)(ray, 0, rng_step, PHILOX_STREAM_MARCH_JITTER), key);
+    return t_near + philox_uniform(bits.x) * step;
+}
+
+#define MARCH_ARGS                                                              \
+    const int n_rays, __global const real* origins,                             \
+        __global const real* directions, __global const real* t_near,          \
+        __global const real* t_far, const real3 box_min,                        \
+        const real3 cells_per_unit, const real3 block_size, const int resolution, \
+        const int block_resolution, const real step, const int max_samples,     \
+        const int jitter, const uint2 key, const uint rng_step,                 \
+        __global const uint* cells, __global const uint* blocks
+
+#define MARCH_OF_ARGS                                                           \
+    {box_min, cells_per_unit, block_size, resolution, block_resolution, step,    \
+     (real)1 / step}
+
+/* count_r = the number of samples ray r keeps, at most max_samples.
+ * origins, directions: real [R, 3]; t_near, t_far: real [R]; cells: uint
+ * [ceil(G^3 / 32)] and blocks: uint [ceil(B^3 / 32)], the grid's two levels;
+ * packed_info: int32 [R, 2] (start, count), count written. */
+__kernel void march_counts(MARCH_ARGS, __global int* packed_info)
+{
+    const int ray = get_global_id(0);
+    if (ray >= n_rays)
+        return;
+    const March m = MARCH_OF_ARGS;
+    const real t0 = march_start(ray, t_near[ray], step, jitter, key, rng_step);
+    const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
+    packed_info[2 * ray + 1] = march_ray(ray, &r, t0, t_far[ray], max_samples, &m, cells,
+                                         blocks, false, 0, 0, 0, 0);
+}
+
+/* The same march again, writing the samples into the slots of the scan.
+ * Slots stop at the capacity C: a ray whose samples would pass it keeps
+ * only those below it (its nearest), later rays keep none, its count is
+ * rewritten to what it keeps, and total[0] becomes min(S, C).
+ * packed_info: int32 [R, 2] (start, count) after the scan; t_starts,
+ * t_ends: real [C]; ray_indices: int32 [C]; total: int32 [1]. */
+__kernel void march_samples(MARCH_ARGS, const int capacity, __global int* packed_info,
+                            __global real* t_starts, __global real* t_ends,
+                            __global int* ray_indices, __global int* total)
+{
+    const int ray = get_global_id(0);
+    if (ray >= n_rays)
+        return;
+    if (ray == 0)
+        total[0] = min(total[0], capacity);
+    const int2 packed = vload2(ray, packed_info);
+    const int room = clamp(capacity - packed.s0, 0, packed.s1);
+    if (room < packed.s1)
+        packed_info[2 * ray + 1] = room;
+    if (room == 0)
+        return;
+    const March m = MARCH_OF_ARGS;
+    const real t0 = march_start(ray, t_near[ray], step, jitter, key, rng_step);
+    const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
+    march_ray(ray, &r, t0, t_far[ray], room, &m, cells, blocks, true, packed.s0, t_starts,
+              t_ends, ray_indices);
+}

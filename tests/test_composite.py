@@ -134,3 +134,91 @@ def test_broken_kernel_is_caught(rt, rng, old, new):
     errors = [rel_err(torch.from_numpy(a.get()), b) for a, b in zip(outs, want_outs)]
     errors += [rel_err(torch.from_numpy(a.get()), b) for a, b in zip(grads, want_grads)]
     assert max(errors) > 1e-3, "the broken kernel went unnoticed"
+
+
+# -- early ray termination (-DTRANSMITTANCE_STOP) -------------------------------------
+
+T_STOP = 1e-4
+
+
+def opaque_rays(rng, dtype, n_rays=40, max_count=40):
+    """Dense rays: most pass T < T_STOP well before their last sample."""
+    sigma, rgb, t_start, t_end, packed, bg = random_rays(rng, dtype, n_rays, max_count)
+    return sigma * 20, rgb, t_start, t_end, packed, bg
+
+
+def stopped_counts(sigma, t_start, t_end, packed):
+    """Per ray, the samples before the first one with tau_i > -log(T_STOP)."""
+    counts = packed[:, 1].clone()
+    for r, (start, count) in enumerate(packed.tolist()):
+        s = slice(start, start + count)
+        dt = t_end[s] - t_start[s]
+        x = torch.where(dt > 0, sigma[s] * dt, torch.zeros_like(dt))
+        tau = torch.cumsum(x, 0) - x  # exclusive prefix sum
+        counts[r] = int((tau <= -np.log(T_STOP)).sum())
+    return counts
+
+
+def stop_variant(rt, source=None):
+    return Composite(rt, "double", source=source, TRANSMITTANCE_STOP=T_STOP)
+
+
+def run_stage(stage, data, upstream):
+    """Outputs and (dsigma, drgb) of a Composite stage, as torch tensors."""
+    args = [ops.to_cl(x) for x in data]
+    outs = stage.forward(*args)
+    grads = stage.backward(*args, *[ops.to_cl(u) for u in upstream])[:2]
+    return [torch.from_numpy(a.get()) for a in outs], [torch.from_numpy(a.get()) for a in grads]
+
+
+def test_early_stop_is_the_exact_composite_of_the_kept_samples(rt, rng):
+    """Values and gradients of the stop variant = the reference on the rays
+    cut before their stop sample; the dropped samples get zero gradients."""
+    data = opaque_rays(rng, torch.float64)
+    sigma, rgb, t_start, t_end, packed, bg = data
+    kept = stopped_counts(sigma, t_start, t_end, packed)
+    assert (kept < packed[:, 1]).sum() > 10
+    upstream = [torch.tensor(rng.normal(size=s)) for s in ((40, 3), 40, 40)]
+    got, got_grads = run_stage(stop_variant(rt), data, upstream)
+    cut = torch.stack([packed[:, 0], kept], 1).to(torch.int32)
+    want, want_grads = outputs_and_grads(reference.composite, sigma, rgb, t_start, t_end,
+                                         cut, bg, upstream)
+    for a, b in zip(got, want):
+        assert rel_err(a, b) <= F64_TOL
+    dropped = torch.ones(len(sigma), dtype=torch.bool)
+    for start, count in cut.tolist():
+        dropped[start:start + count] = False
+    for a, b in zip(got_grads, want_grads[:2]):
+        assert rel_err(a[~dropped], b[~dropped]) <= F64_TOL
+        assert not a[dropped].any()
+
+
+def test_early_stop_error_is_within_its_bound(rt, dtype, rng):
+    """|color - exact| <= T_STOP max(rgb, bg) per channel, |opacity - exact| <=
+    T_STOP, against the default build, in both precisions."""
+    tdtype = getattr(torch, dtype.name)
+    data = opaque_rays(rng, tdtype)
+    args = [ops.to_cl(x) for x in data]
+    exact = [a.get() for a in Composite(rt, dtype).forward(*args)]
+    stopped = [a.get() for a in Composite(rt, dtype, TRANSMITTANCE_STOP=T_STOP).forward(*args)]
+    brightest = max(float(data[1].max()), float(data[5].max()))
+    rounding = 1e-12 if dtype == np.float64 else 1e-5
+    color_err = np.abs(stopped[0] - exact[0]).max()
+    assert 0 < color_err <= T_STOP * brightest + rounding
+    assert np.abs(stopped[1] - exact[1]).max() <= T_STOP + rounding
+
+
+@pytest.mark.parametrize("old,new", [
+    ("return tau > -log((real)TRANSMITTANCE_STOP);",
+     "return tau > -log((real)TRANSMITTANCE_STOP) + 1;"),           # stops late
+    ("for (int i = stop - 1; i >= start; --i)",
+     "for (int i = end - 1; i >= start; --i)"),                     # backward ignores the stop
+])
+def test_broken_early_stop_is_caught(rt, rng, old, new):
+    data = opaque_rays(rng, torch.float64)
+    upstream = [torch.tensor(rng.normal(size=s)) for s in ((40, 3), 40, 40)]
+    want, want_grads = run_stage(stop_variant(rt), data, upstream)
+    got, got_grads = run_stage(stop_variant(rt, mutated_source("composite.cl", old, new)),
+                               data, upstream)
+    errors = [rel_err(a, b) for a, b in zip(got + got_grads, want + want_grads)]
+    assert max(errors) > 1e-6, "the broken kernel went unnoticed"

@@ -9,9 +9,10 @@ gradients of those into its parameters. Every field offers::
     parameters() -> [(param, grad), ...]
 """
 
+from .ngp import NGPConfig, NGPField
 from .tiny import TinyConfig, TinyField
 
-MODELS = {"tiny": (TinyConfig, TinyField)}
+MODELS = {"tiny": (TinyConfig, TinyField), "ngp": (NGPConfig, NGPField)}
 
 
 def model_names() -> list[str]:

@@ -11,11 +11,12 @@ surfaces, which this model is too small to fit in minutes anyway.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from ..blocked import BLOCK, n_blocks
-from ..encoding_frequency import FrequencyEncoding
-from ..field_head import RAW_FEATURES, FieldHead
+from ..encoding_frequency import MAX_FREQS, FrequencyEncoding
+from ..field_head import DENSITY_DEFINES, RAW_FEATURES, FieldHead
 from ..mlp import MLP, MLPConfig
 
 
@@ -30,6 +31,20 @@ class TinyConfig:
     density: str = "trunc_exp"  # density activation: trunc_exp, softplus or relu
     density_bias: float = 0.0  # added to the raw density before the activation
 
+    def __post_init__(self):
+        """Refuse values the field cannot be built with (ValueError)."""
+        problems = [message for holds, message in (
+            (0 <= self.pos_freqs <= MAX_FREQS, f"pos_freqs must be in [0, {MAX_FREQS}]"),
+            (self.width >= 1, "width must be >= 1"),
+            (self.depth >= 1, "depth must be >= 1"),
+            (self.skip is None or 1 <= self.skip <= self.depth,
+             "skip must be None or in [1, depth]"),
+            (self.density in DENSITY_DEFINES, f"density must be one of {sorted(DENSITY_DEFINES)}"),
+            (math.isfinite(self.density_bias), "density_bias must be finite"),
+        ) if not holds]
+        if problems:
+            raise ValueError(f"{'; '.join(problems)} (got {self})")
+
 
 class TinyField:
     """Frequency encoding -> MLP -> (sigma, rgb), forward and backward."""
@@ -39,7 +54,7 @@ class TinyField:
         self.encoding = FrequencyEncoding(rt, dtype, config.pos_freqs, include_input=True)
         n_in = self.encoding.n_outputs(3)
         self.mlp = MLP(rt, dtype, MLPConfig(n_in, config.width, config.depth, RAW_FEATURES,
-                                            config.skip, "relu", "none"), seed)
+                                            skip=config.skip), seed)
         self.head = FieldHead(rt, dtype, config.density, config.density_bias)
         self.rt, self.dtype = self.mlp.rt, self.mlp.dtype
         self._capacity = -1

@@ -1,0 +1,114 @@
+"""Model "ngp": the Instant-NGP field (Müller et al. 2022) from the kernels.
+
+    h        = hash_encode(x)                        [L F features]
+    g        = density_net(h)                        [geo_features], g_0 = raw density
+    raw_rgb  = colour_net([g, sh_encode(d)])         [3]
+    sigma    = trunc_exp(g_0),   rgb = sigmoid(raw_rgb)
+
+Positions ``x`` are mapped from the scene box to [-1, 1]^3 (the hash grid
+covers that cube), directions ``d`` are the unit ray directions, encoded by
+real spherical harmonics up to degree 4. All of ``g`` (density included)
+feeds the colour network, as in instant-ngp; so the density gradient is added
+into feature 0 of the colour network's input gradient before the density
+network's backward. No gradient flows into positions or directions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..blocked import BLOCK, n_blocks
+from ..encoding_hash import HashEncoding, HashEncodingConfig
+from ..encoding_sh import N_OUTPUTS as SH_FEATURES
+from ..encoding_sh import SphericalHarmonicsEncoding
+from ..field_head import FieldHead
+from ..mlp import MLP, MLPConfig
+
+
+@dataclass(frozen=True)
+class NGPConfig:
+    """Hyper-parameters of the ngp model (JSON-able)."""
+
+    n_levels: int = 16  # hash grid levels
+    n_features: int = 2  # features per level
+    log2_table_size: int = 17  # at most 2^T table rows per level
+    min_resolution: int = 16  # cells per axis of the coarsest level
+    max_resolution: int = 512  # cells per axis of the finest level
+    density_width: int = 64  # hidden width of the density network (one hidden layer)
+    geo_features: int = 16  # density network outputs; feature 0 is the raw density
+    colour_width: int = 64  # hidden width of the colour network
+    colour_depth: int = 2  # hidden layers of the colour network
+    density: str = "trunc_exp"  # density activation: trunc_exp, softplus or relu
+    density_bias: float = 0.0  # added to the raw density before the activation
+
+    def hash_config(self) -> HashEncodingConfig:
+        return HashEncodingConfig(self.n_levels, self.n_features, self.log2_table_size,
+                                  self.min_resolution, self.max_resolution)
+
+
+class NGPField:
+    """Hash grid -> density MLP -> colour MLP on SH directions, forward and backward."""
+
+    def __init__(self, rt, dtype, config: NGPConfig, seed: int = 0):
+        self.config = config
+        self.encoding = HashEncoding(rt, dtype, config.hash_config())
+        self.rt, self.dtype = self.encoding.rt, self.encoding.dtype
+        self.table = self.encoding.init_table(seed)
+        self.table_grad = self.rt.empty(self.table.shape, self.dtype)
+        self.directions = SphericalHarmonicsEncoding(rt, dtype)
+        n_hash = config.hash_config().n_outputs
+        self.density_net = MLP(rt, dtype, MLPConfig(n_hash, config.density_width, 1,
+                                                    config.geo_features), seed + 1)
+        self.colour_net = MLP(rt, dtype, MLPConfig(config.geo_features, config.colour_width,
+                                                   config.colour_depth, 3,
+                                                   n_extra=SH_FEATURES), seed + 2)
+        self.head = FieldHead(rt, dtype, config.density, config.density_bias)
+        self._capacity = -1
+
+    def _grow(self, n: int):
+        """Encoding, head and gradient buffers for at least n samples."""
+        if n <= self._capacity:
+            return
+        nb = n_blocks(n)
+        empty = self.rt.empty
+        # hash features: real [NB, L F, 16]; SH: real [NB, 16, 16]
+        self._encoded = empty((nb, self.density_net.config.n_in, BLOCK), self.dtype)
+        self._sh = empty((nb, SH_FEATURES, BLOCK), self.dtype)
+        # raw colour gradient: real [NB, 3, 16]
+        self._d_raw_colour = empty((nb, 3, BLOCK), self.dtype)
+        # sigma: real [S]; rgb: real [S, 3]
+        self._sigma, self._rgb = empty(n, self.dtype), empty((n, 3), self.dtype)
+        self._capacity = n
+
+    def forward(self, positions, directions, n: int):
+        """Density and colour of n samples.
+
+        Args:
+            positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
+            directions: real [NB, 3, 16] blocked unit directions.
+        Returns:
+            (sigma real [n], rgb real [n, 3]), owned by the field.
+        """
+        self._grow(n)
+        nb = n_blocks(n)
+        self._positions = positions
+        encoded = self.encoding.forward(positions, self.table, n, out=self._encoded[:nb])
+        self._geo = self.density_net.forward(encoded, n)
+        sh = self.directions.forward(directions, n, out=self._sh[:nb])
+        self._raw_colour = self.colour_net.forward(self._geo, n, extra=sh)
+        return self.head.forward(self._geo, n, self._sigma[:n], self._rgb[:n],
+                                 raw_colour=self._raw_colour)
+
+    def backward(self, dsigma, drgb, n: int):
+        """Parameter gradients from dsigma real [n] and drgb real [n, 3] of the
+        last forward."""
+        d_raw_colour = self.head.backward_colour(self._raw_colour, drgb,
+                                                 self._d_raw_colour[:n_blocks(n)])
+        d_geo = self.colour_net.backward(d_raw_colour, n, need_dx=True)
+        self.head.backward_density(self._geo, dsigma, d_geo, accumulate=True)
+        d_encoded = self.density_net.backward(d_geo, n, need_dx=True)
+        self.encoding.backward(self._positions, d_encoded, n, out=self.table_grad)
+
+    def parameters(self):
+        return ([(self.table, self.table_grad)] + self.density_net.parameters()
+                + self.colour_net.parameters())
