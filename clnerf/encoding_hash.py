@@ -1,0 +1,239 @@
+"""Multiresolution hash encoding (Mueller et al. 2022), ``kernels/encoding_hash.cl``.
+
+L levels of F trainable features each. Level l is a grid of ``N_l`` cells per
+axis, ``N_l = floor(N_min b^l)`` with ``b = exp((ln N_max - ln N_min) /
+(L - 1))``. A position ``x in [-1, 1]^3`` maps to ``u = (x + 1) / 2``, clamped
+to ``[0, 1]^3`` (positions outside the box take the value at the nearest
+point of its surface), and to ``p = u N_l``; the cell's lower vertex is
+``c = min(floor(p), N_l - 1)`` and the fraction ``w = p - c``. Vertex ``v``
+is row ``offset_l + index_l(v)`` of one flat table ``real [rows, F]``::
+
+    dense  ((N_l + 1)^3 <= 2^T):  index = v_x + (N_l + 1) (v_y + (N_l + 1) v_z)
+    hashed (otherwise):           index = (v_x ^ 2654435761 v_y ^ 805459861 v_z) mod 2^T
+
+(32-bit wrapping products), so a level has ``min((N_l + 1)^3, 2^T)`` rows.
+Features are trilinear blends of the cell's 8 vertices::
+
+    y[l F + f] = sum_{b in {0,1}^3} prod_axes (b ? w : 1 - w) table[row(c + b), f]
+
+The backward adds ``weight_b dy[l F + f]`` into row ``row(c + b)`` for every
+sample and corner; rows shared through hash collisions sum their
+contributions. No gradient flows into the positions (nothing needs it).
+
+Accumulation. Core OpenCL has no floating-point atomic add; two portable
+ways are built (``accumulate``):
+
+- ``"serial"``: one work-item owns a level and walks every sample block,
+  adding plainly; levels have disjoint rows, so nothing races. L-way
+  parallel: right for a CPU (2 cores here), wrong for a GPU.
+- ``"atomic"``: one work-item per (sample block, level), adding with a
+  compare-and-swap loop on the value's bits (int32 for float32; int64,
+  ``cl_khr_int64_base_atomics``, for float64). Parallel in every sample:
+  right for a GPU.
+
+``"auto"`` takes serial on CPU devices and atomic elsewhere. On PoCL (2
+cores, S = 262144, L = 16, F = 2, T = 19, float32) serial took ~28 ms and
+atomic ~76 ms: a locked compare-and-swap costs ~20 cycles and waits for its
+cache line, where a plain add overlaps its misses. See the report in the
+module's tests for the measurement.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pyopencl as cl
+
+from .blocked import BLOCK, n_blocks
+from .buffers import output
+from .stage import Stage
+
+FORWARD_LOCAL = (16, 1)  # (sample blocks, levels) per work-group; fixed: no recompiles
+ATOMIC_LOCAL = (16, 1)   # work-items per group of the atomic backward
+SERIAL_LOCAL = (1, 1)    # one work-item per level: the serial backward
+ACCUMULATE_MODES = ("auto", "serial", "atomic")
+INIT_SCALE = 1e-4        # table entries start U(-1e-4, 1e-4) (the paper's choice)
+MAX_LOG2_TABLE_SIZE = 24
+MAX_RESOLUTION = 1 << 20  # vertex indices stay exact in float32 (< 2^24)
+
+
+@dataclasses.dataclass(frozen=True)
+class HashEncodingConfig:
+    """Configuration of a hash grid (JSON-able: ``HashEncodingConfig(**d)``)."""
+
+    n_levels: int = 16         # L, grid levels (coarse to fine)
+    n_features: int = 2        # F, features stored per table row
+    log2_table_size: int = 19  # T, a level has at most 2^T rows
+    min_resolution: int = 16   # N_min, cells per axis of the coarsest level
+    max_resolution: int = 2048  # N_max, cells per axis of the finest level
+
+    def __post_init__(self):
+        if self.n_levels < 1 or self.n_features < 1:
+            raise ValueError(f"hash encoding: n_levels and n_features must be >= 1, "
+                             f"got {self.n_levels} and {self.n_features}")
+        if not 1 <= self.log2_table_size <= MAX_LOG2_TABLE_SIZE:
+            raise ValueError(f"hash encoding: log2_table_size must be in "
+                             f"1..{MAX_LOG2_TABLE_SIZE}, got {self.log2_table_size}")
+        if not 1 <= self.min_resolution <= self.max_resolution <= MAX_RESOLUTION:
+            raise ValueError(f"hash encoding: need 1 <= min_resolution <= max_resolution "
+                             f"<= {MAX_RESOLUTION}, got {self.min_resolution} and "
+                             f"{self.max_resolution}")
+        if self.n_levels == 1 and self.min_resolution != self.max_resolution:
+            raise ValueError("hash encoding: one level needs min_resolution == max_resolution")
+        if self.n_rows * self.n_features >= 1 << 31:
+            raise ValueError("hash encoding: the table must have fewer than 2^31 elements")
+
+    @property
+    def growth_factor(self) -> float:
+        """b = exp((ln N_max - ln N_min) / (L - 1)); 1 for one level."""
+        if self.n_levels == 1:
+            return 1.0
+        return math.exp((math.log(self.max_resolution) - math.log(self.min_resolution))
+                        / (self.n_levels - 1))
+
+    @property
+    def resolutions(self) -> list[int]:
+        """N_l = floor(N_min b^l), where a value within 1e-9 (relative) of an
+        integer counts as that integer, so that the finest level gets exactly
+        N_max despite the rounding of b^l (16 b^15 = 4095.99999999999 for
+        N_min = 16, N_max = 4096)."""
+        out = []
+        for level in range(self.n_levels):
+            value = self.min_resolution * self.growth_factor**level
+            nearest = round(value)
+            out.append(nearest if abs(value - nearest) <= 1e-9 * value else math.floor(value))
+        return out
+
+    @property
+    def hashed(self) -> list[bool]:
+        """Whether level l is hashed: its (N_l + 1)^3 vertices exceed 2^T rows."""
+        return [(n + 1) ** 3 > 1 << self.log2_table_size for n in self.resolutions]
+
+    @property
+    def level_rows(self) -> list[int]:
+        """Rows of level l: min((N_l + 1)^3, 2^T)."""
+        return [min((n + 1) ** 3, 1 << self.log2_table_size) for n in self.resolutions]
+
+    @property
+    def level_offsets(self) -> list[int]:
+        """First table row of each level."""
+        return [sum(self.level_rows[:level]) for level in range(self.n_levels)]
+
+    @property
+    def n_rows(self) -> int:
+        return sum(self.level_rows)
+
+    @property
+    def n_outputs(self) -> int:
+        """L F output features, level-major."""
+        return self.n_levels * self.n_features
+
+    def init_table(self, seed: int, dtype=np.float32) -> np.ndarray:
+        """real [rows, F], U(-1e-4, 1e-4) from numpy's generator seeded with ``seed``."""
+        rng = np.random.default_rng(seed)
+        shape = (self.n_rows, self.n_features)
+        return rng.uniform(-INIT_SCALE, INIT_SCALE, shape).astype(dtype)
+
+    def defines(self) -> dict:
+        """Build defines of kernels/encoding_hash.cl (the per-level lists as C
+        initialisers)."""
+        def c_list(values):
+            return ",".join(str(int(v)) for v in values)
+
+        return dict(N_LEVELS=self.n_levels, N_FEATURES=self.n_features,
+                    LOG2_TABLE_SIZE=self.log2_table_size,
+                    LEVEL_RESOLUTIONS=c_list(self.resolutions),
+                    LEVEL_OFFSETS=c_list(self.level_offsets),
+                    LEVEL_HASHED=c_list(self.hashed))
+
+
+def choose_accumulate(accumulate: str, device, real: str) -> str:
+    """The backward's accumulation on a device: "serial" or "atomic".
+
+    "auto" is serial on CPUs and atomic elsewhere (see the module doc).
+    Atomic float64 needs cl_khr_int64_base_atomics; without it the serial
+    kernel, which needs no atomics, is used.
+    """
+    if accumulate not in ACCUMULATE_MODES:
+        raise ValueError(f"hash encoding: accumulate must be one of {ACCUMULATE_MODES}, "
+                         f"got {accumulate!r}")
+    if accumulate == "auto":
+        accumulate = "serial" if device.type & cl.device_type.CPU else "atomic"
+    if (accumulate == "atomic" and real == "double"
+            and "cl_khr_int64_base_atomics" not in device.extensions):
+        accumulate = "serial"
+    return accumulate
+
+
+class HashEncoding(Stage):
+    """Forward and backward (into the table) of the hash encoding, blocked.
+
+    Args:
+        rt: the runtime; dtype: float32 or float64.
+        config: a :class:`HashEncodingConfig` (L, F, T are build defines).
+        accumulate: "auto", "serial" or "atomic" (see the module doc).
+        source: replacement text of kernels/encoding_hash.cl (mutation tests).
+    """
+
+    kernel_file = "encoding_hash.cl"
+
+    def __init__(self, rt=None, dtype="float", config: HashEncodingConfig | None = None,
+                 accumulate: str = "auto", source=None):
+        config = config or HashEncodingConfig()
+        super().__init__(rt, dtype, source, **config.defines())
+        self.config = config
+        self.accumulate = choose_accumulate(accumulate, self.rt.device, self.real)
+        self.defines["GRAD_ATOMIC"] = int(self.accumulate == "atomic")
+        self._forward_kernel = self.kernel("hash_encode_forward")
+        self._backward_kernel = self.kernel("hash_encode_backward")
+        self._zero = np.zeros(1, self.dtype)  # fill pattern of the gradient
+
+    def init_table(self, seed: int):
+        """A fresh table on the device: real [rows, F], U(-1e-4, 1e-4)."""
+        return self.rt.to_device(self.config.init_table(seed, self.dtype))
+
+    def _check(self, name: str, array, shape):
+        self.check_dtype(**{name: array})
+        if tuple(array.shape) != tuple(shape):
+            raise ValueError(f"hash encoding: {name} must have shape {list(shape)}, "
+                             f"got {list(array.shape)}")
+
+    def forward(self, x, table, n_samples: int, out=None):
+        """Features of the first n_samples positions; padded samples give 0.
+
+        x: real [NB, 3, 16] in [-1, 1]; table: real [rows, F].
+        Returns y: real [NB, L F, 16].
+        """
+        blocks = n_blocks(n_samples)
+        self._check("x", x, (blocks, 3, BLOCK))
+        self._check("table", table, (self.config.n_rows, self.config.n_features))
+        # y: real [NB, L F, 16]
+        y = output(self.rt, out, (blocks, self.config.n_outputs, BLOCK), self.dtype, "y")
+        self.rt.launch(self._forward_kernel, (blocks, self.config.n_levels), FORWARD_LOCAL,
+                       np.int32(n_samples), x, table, y)
+        return y
+
+    def backward(self, x, dy, n_samples: int, out=None):
+        """d loss / d table from dy; rows no sample touches get 0.
+
+        x: real [NB, 3, 16]; dy: real [NB, L F, 16].
+        Returns grad_table: real [rows, F] (``out`` is overwritten).
+        """
+        blocks = n_blocks(n_samples)
+        self._check("x", x, (blocks, 3, BLOCK))
+        self._check("dy", dy, (blocks, self.config.n_outputs, BLOCK))
+        # grad_table: real [rows, F]
+        grad = output(self.rt, out, (self.config.n_rows, self.config.n_features),
+                      self.dtype, "grad_table")
+        # enqueue_fill_buffer: ~6 ms for the default 49 MB table, where
+        # pyopencl's Array.fill kernel took ~95 ms on PoCL.
+        cl.enqueue_fill_buffer(self.rt.queue, grad.base_data, self._zero, 0, grad.nbytes)
+        if self.accumulate == "atomic":
+            items, per_item, local = blocks, 1, ATOMIC_LOCAL
+        else:
+            items, per_item, local = 1, max(blocks, 1), SERIAL_LOCAL
+        self.rt.launch(self._backward_kernel, (items, self.config.n_levels), local,
+                       np.int32(n_samples), np.int32(per_item), x, dy, grad)
+        return grad

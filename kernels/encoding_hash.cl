@@ -1,0 +1,246 @@
+/* encoding_hash.cl: multiresolution hash encoding (Mueller et al., "Instant
+ * Neural Graphics Primitives", 2022), forward and backward into the table.
+ *
+ * Build defines: N_LEVELS (L), N_FEATURES (F), LOG2_TABLE_SIZE (T), three
+ * comma lists of L ints: LEVEL_RESOLUTIONS (N_l), LEVEL_OFFSETS (first table
+ * row of level l), LEVEL_HASHED (1 where level l is hashed); and GRAD_ATOMIC
+ * (how the backward adds into the table, see there).
+ *
+ * A position x in [-1, 1]^3 maps to u = (x + 1) / 2, clamped to [0, 1]^3
+ * (a NaN coordinate counts as 0), and on level l to p = u N_l. The cell is
+ * c = min(floor(p), N_l - 1) per axis, so u = 1 lies in the last cell at
+ * fraction 1, and the fraction is w = p - c in [0, 1]. Vertex v = c + b,
+ * b in {0, 1}^3, is table row offset_l + index_l(v), with
+ *   dense  (the (N_l + 1)^3 vertices fit in 2^T rows):
+ *          index = v_x + (N_l + 1) (v_y + (N_l + 1) v_z),
+ *   hashed: index = (v_x * 1 ^ v_y * 2654435761 ^ v_z * 805459861) mod 2^T,
+ * products wrapping in 32 bits. Feature f of level l is the trilinear blend
+ *   y[l F + f] = sum_b prod_axes (b ? w : 1 - w) table[row(c + b), f],
+ * so the backward is d table[row(c + b), f] += weight_b dy[l F + f], summed
+ * over every (sample, corner) that lands on a row: rows shared by hash
+ * collisions (or by neighbouring samples) add up. Nothing flows into x.
+ *
+ * One work-item per (sample block, level): the 16 samples of a block in the
+ * lanes of a real16, so that cell, weight and index arithmetic run on
+ * vectors; only the table reads and adds are per lane. Rows of 16 lanes are
+ * read and written through real16 pointers: buffers start at
+ * CL_DEVICE_MEM_BASE_ADDR_ALIGN, at least the size of a long16, so every row
+ * is aligned (PoCL calls vload16/vstore16 out of line; the pointers made the
+ * forward ~25% faster).
+ * x: real [NB, 3, 16]; table, grad_table: real [rows, F]; y, dy: real
+ * [NB, L F, 16] (level-major features).
+ */
+
+#define N_OUTPUTS (N_LEVELS * N_FEATURES)
+#define TABLE_MASK ((1u << LOG2_TABLE_SIZE) - 1u)
+#define PRIME_Y 2654435761u
+#define PRIME_Z 805459861u
+
+__constant int level_resolution[N_LEVELS] = {LEVEL_RESOLUTIONS};
+__constant int level_offset[N_LEVELS] = {LEVEL_OFFSETS};
+__constant int level_hashed[N_LEVELS] = {LEVEL_HASHED};
+
+#ifdef REAL_IS_DOUBLE
+typedef long16 lane_mask;
+#else
+typedef int16 lane_mask;
+#endif
+#define convert_real16 CLNERF_CAT(convert_, CLNERF_CAT(REAL, 16))
+
+/* PoCL 3.0 does not inline helpers into its several work-group variants of
+ * a kernel, nor unroll these short loops by itself; forcing both halved the
+ * forward time. */
+#define INLINE inline __attribute__((always_inline))
+
+/* The eight corners of each lane's cell on one level: the index of the
+ * corner row's first table element (row F) and the trilinear weight;
+ * corner b = bx + 2 by + 4 bz. */
+typedef struct {
+    uint16 element[8];
+    real16 weight[8];
+} cell_corners;
+
+/* Lower vertex c of the cell holding coordinate x (in [-1, 1]) on a grid of
+ * `resolution` cells, and the fraction p - c in [0, 1] (see the file doc).
+ * Written with ?: and conversions, which PoCL inlines, instead of
+ * fmin/fmax/floor, which it calls: u >= 0, so truncating p is its floor;
+ * a NaN fails both tests and gives u = 0. */
+INLINE uint16 grid_cell(real16 x, int resolution, real16* fraction)
+{
+    const real16 t = (x + (real)1) * (real)0.5;
+    const real16 u = t > (real16)0 ? (t < (real16)1 ? t : (real16)1) : (real16)0;
+    const real16 p = u * (real)resolution;
+    const uint16 last = (uint16)(resolution - 1), floor_p = convert_uint16(p);
+    const uint16 cell = floor_p > last ? last : floor_p;
+    *fraction = p - convert_real16(cell);
+    return cell;
+}
+
+/* Corners of the cells of block `block`'s samples on level `level`. */
+INLINE cell_corners level_corners(__global const real16* x, int block, int level)
+{
+    const int resolution = level_resolution[level];
+    const bool hashed = level_hashed[level];
+    /* Per axis, the index terms of the two vertices c and c + 1: the vertex
+     * times the axis multiplier (dense strides or hash primes). */
+    const uint side = (uint)resolution + 1;
+    const uint multiplier[3] = {1, hashed ? PRIME_Y : side, hashed ? PRIME_Z : side * side};
+    uint16 term[3][2];
+    real16 weight[3][2];
+#pragma unroll
+    for (int axis = 0; axis < 3; ++axis) {
+        real16 fraction;
+        const uint16 cell = grid_cell(x[block * 3 + axis], resolution, &fraction);
+        term[axis][0] = cell * multiplier[axis];
+        term[axis][1] = term[axis][0] + multiplier[axis];
+        weight[axis][0] = (real)1 - fraction;
+        weight[axis][1] = fraction;
+    }
+    cell_corners corners;
+#pragma unroll
+    for (int b = 0; b < 8; ++b) {
+        const uint16 tx = term[0][b & 1], ty = term[1][(b >> 1) & 1], tz = term[2][b >> 2];
+        const uint16 index = hashed ? (tx ^ ty ^ tz) & TABLE_MASK : tx + ty + tz;
+        corners.element[b] = (index + (uint)level_offset[level]) * N_FEATURES;
+        corners.weight[b] = weight[0][b & 1] * weight[1][(b >> 1) & 1] * weight[2][b >> 2];
+    }
+    return corners;
+}
+
+/* table[e[lane]] for the 16 lanes. On an AVX-512 CPU (PoCL compiles for the
+ * host) one vgatherdps instruction: ~30% faster forward than the 16 scalar
+ * loads that LLVM makes of the portable form. */
+#if defined(__AVX512F__) && !defined(REAL_IS_DOUBLE)
+typedef float avx512_floats __attribute__((vector_size(64)));
+typedef int avx512_ints __attribute__((vector_size(64)));
+INLINE real16 gather16(__global const real* table, uint16 e)
+{
+    /* The builtin takes a private pointer; a global one cannot be cast to
+     * it directly (the address spaces are one on a CPU). */
+    return as_float16(__builtin_ia32_gathersiv16sf(
+        (avx512_floats)(float16)0, (const void*)(uintptr_t)table, (avx512_ints)as_int16(e),
+        (ushort)0xffff, sizeof(float)));
+}
+#else
+INLINE real16 gather16(__global const real* table, uint16 e)
+{
+    return (real16)(table[e.s0], table[e.s1], table[e.s2], table[e.s3],
+                    table[e.s4], table[e.s5], table[e.s6], table[e.s7],
+                    table[e.s8], table[e.s9], table[e.sa], table[e.sb],
+                    table[e.sc], table[e.sd], table[e.se], table[e.sf]);
+}
+#endif
+
+/* Lanes of block `block` that hold samples (index < n_samples). */
+INLINE lane_mask sample_lanes(int block, int n_samples)
+{
+    const lane_mask lane =
+        (lane_mask)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    return lane < (lane_mask)(n_samples - block * BLOCK);
+}
+
+/* Global range (NB, L): work-item (block, level). Padding lanes give 0. */
+__kernel void hash_encode_forward(const int n_samples,
+                                  __global const real16* restrict x,
+                                  __global const real* restrict table,
+                                  __global real16* restrict y)
+{
+    const int block = get_global_id(0), level = get_global_id(1);
+    if (block * BLOCK >= n_samples)
+        return;
+    const cell_corners corners = level_corners(x, block, level);
+    const lane_mask valid = sample_lanes(block, n_samples);
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f) {
+        real16 feature = 0;
+#pragma unroll
+        for (int b = 0; b < 8; ++b)
+            feature += corners.weight[b] * gather16(table + f, corners.element[b]);
+        y[block * N_OUTPUTS + level * N_FEATURES + f] = valid ? feature : (real16)0;
+    }
+}
+
+/* ---- backward: grad_table[row, f] += weight dy, for every lane and corner.
+ * Core OpenCL has no floating-point atomic add. With GRAD_ATOMIC, every
+ * (block, level) is its own work-item and adds with a compare-and-swap loop
+ * on the value's bits (32-bit atomic_cmpxchg for float, 64-bit atom_cmpxchg
+ * of cl_khr_int64_base_atomics for double): any number of work-items may hit
+ * one row. Without it, one work-item owns a level and walks all its blocks,
+ * adding plainly: levels have disjoint rows, so no two work-items ever touch
+ * one row, and the host launches exactly one work-item per level. */
+#if GRAD_ATOMIC
+#ifdef REAL_IS_DOUBLE
+#pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
+INLINE void add_to_table(__global real* element, real value)
+{
+    volatile __global long* bits = (volatile __global long*)element;
+    long seen = *bits, expected;
+    do {
+        expected = seen;
+        seen = atom_cmpxchg(bits, expected, as_long(as_double(expected) + value));
+    } while (seen != expected);
+}
+#else
+INLINE void add_to_table(__global real* element, real value)
+{
+    volatile __global int* bits = (volatile __global int*)element;
+    int seen = *bits, expected;
+    do {
+        expected = seen;
+        seen = atomic_cmpxchg(bits, expected, as_int(as_float(expected) + value));
+    } while (seen != expected);
+}
+#endif
+#else
+INLINE void add_to_table(__global real* element, real value)
+{
+    *element += value;
+}
+#endif
+
+/* Adds the contributions of block `block`'s samples on level `level`; one
+ * pass over the lanes per corner adds all F features of a row (half the
+ * time of one pass per feature). */
+INLINE void accumulate_block(__global const real16* x, __global const real16* dy,
+                             __global real* grad_table, int n_samples,
+                             int block, int level)
+{
+    const cell_corners corners = level_corners(x, block, level);
+    const int n_lanes = min(BLOCK, n_samples - block * BLOCK);
+    real16 dy_level[N_FEATURES];
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f)
+        dy_level[f] = dy[block * N_OUTPUTS + level * N_FEATURES + f];
+#pragma unroll
+    for (int b = 0; b < 8; ++b) {
+        /* Lanes are read through pointers to the vectors' components. */
+        const uint16 element = corners.element[b];
+        real16 value[N_FEATURES];
+#pragma unroll
+        for (int f = 0; f < N_FEATURES; ++f)
+            value[f] = corners.weight[b] * dy_level[f];
+        for (int lane = 0; lane < n_lanes; ++lane) {
+            const uint row_start = ((const uint*)&element)[lane];
+#pragma unroll
+            for (int f = 0; f < N_FEATURES; ++f)
+                add_to_table(grad_table + row_start + f, ((const real*)&value[f])[lane]);
+        }
+    }
+}
+
+/* grad_table must hold zeros (or a gradient to add to). Global range
+ * (work-items per level, L); work-item (item, level) does blocks
+ * [item * blocks_per_item, (item + 1) * blocks_per_item). Without
+ * GRAD_ATOMIC the host launches one item per level (blocks_per_item >= NB). */
+__kernel void hash_encode_backward(const int n_samples, const int blocks_per_item,
+                                   __global const real16* restrict x,
+                                   __global const real16* restrict dy,
+                                   __global real* restrict grad_table)
+{
+    const int item = get_global_id(0), level = get_global_id(1);
+    const int n_blocks = (n_samples + BLOCK - 1) / BLOCK;
+    const int first = item * blocks_per_item;
+    const int end = min(first + blocks_per_item, n_blocks);
+    for (int block = first; block < end; ++block)
+        accumulate_block(x, dy, grad_table, n_samples, block, level);
+}
