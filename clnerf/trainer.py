@@ -9,7 +9,6 @@ The host enqueues kernels only; it reads the loss back when it logs.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,19 +21,36 @@ from .renderer import Renderer, SceneBounds
 
 @dataclass
 class TrainConfig:
-    """Everything that decides a training run (JSON-able)."""
+    """Everything that decides a training run (JSON-able).
+
+    ``TrainConfig.for_model(name)`` starts from the settings that model trains
+    best with; the plain defaults below are those of the tiny model.
+    """
 
     model: str = "tiny"  # a name in clnerf.models.MODELS
     model_config: dict = field(default_factory=dict)  # overrides of the model's defaults
-    batch_rays: int = 1024  # rays per step, drawn uniformly over all training pixels
-    n_samples: int = 64  # stratified samples per ray inside the scene box
+    batch_rays: int = 1024  # rays per step (the first step's, with target_samples)
+    n_samples: int = 64  # stratified samples per ray in the box (without a grid)
     loss: str = "mse"  # colour loss: mse or huber
     lr: float = 5e-3  # initial Adam learning rate
     lr_final: float = 5e-4  # learning rate reached at decay_steps, held after
     decay_steps: int = 3000  # length of the exponential learning-rate decay
     warmup_steps: int = 0  # linear learning-rate warm-up
+    adam_eps: float = 1e-8  # Adam's epsilon
+    adam_beta2: float = 0.999  # Adam's second-moment decay
+    grid_resolution: int = 0  # occupancy grid cells per axis; 0: no grid, stratified samples
+    grid_update_every: int = 16  # steps between occupancy grid updates
+    march_steps_per_diagonal: int = 512  # march step = box diagonal / this (with a grid)
+    target_samples: int = 0  # adapt rays per step to about this many samples; 0: fixed
+    max_batch_rays: int = 1 << 15  # upper bound of the adapted rays per step
     seed: int = 0  # parameter initialisation and ray/sample draws
     dtype: str = "float32"  # float32 for speed; float64 for checking
+
+    @classmethod
+    def for_model(cls, model: str, **overrides) -> "TrainConfig":
+        if model not in MODELS:
+            raise ValueError(f"unknown model {model!r}: choose from {sorted(MODELS)}")
+        return cls(model=model, **{**MODELS[model].training, **overrides})
 
 
 class Trainer:
@@ -52,13 +68,15 @@ class Trainer:
         if config.model not in MODELS:
             raise ValueError(f"unknown model {config.model!r}: choose from {sorted(MODELS)}")
         self.rt, self.config = rt, config
-        dtype = np.dtype(config.dtype)
-        config_cls, field_cls = MODELS[config.model]
-        self.model_config = config_cls(**config.model_config)
-        self.field = field_cls(rt, dtype, self.model_config, seed=config.seed)
-        self.renderer = Renderer(rt, dtype, self.field, bounds, config.n_samples)
+        self.dtype = dtype = np.dtype(config.dtype)
+        spec = MODELS[config.model]
+        self.model_config = spec.config(**config.model_config)
+        self.field = spec.field(rt, dtype, self.model_config, seed=config.seed)
+        self.grid = make_grid(rt, dtype, bounds, config)
+        self.renderer = Renderer(rt, dtype, self.field, bounds, config.n_samples, self.grid)
         self.loss_stage = ColourLoss(rt, dtype, config.loss)
-        self.optimizer = Adam(self.field.parameters(), rt)
+        self.optimizer = Adam(self.field.parameters(), rt, betas=(0.9, config.adam_beta2),
+                              eps=config.adam_eps)
         self.schedule = ExponentialDecay(config.lr, config.lr_final, config.decay_steps,
                                          config.warmup_steps)
         # images: real [N, H, W, 3]; poses: real [N, 4, 4]; intrinsics: real [N, 4]
@@ -68,20 +86,38 @@ class Trainer:
         self.background = rt.to_device(np.asarray(background, dtype))
         self.n_images, self.height, self.width = train.images.shape[:3]
         self.step_count = 0
-        # per-step buffers, allocated once: picks int32 [B] x2; target, origins,
-        # directions, dcolor real [B, 3]; loss real [2] (loss, mse)
-        b = config.batch_rays
+        self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
+        self._loss = rt.zeros(2, dtype)  # real [2] (loss, mse)
+        self._allocate(config.batch_rays)
+
+    def _allocate(self, batch_rays: int):
+        """Per-step buffers for batch_rays rays: picks int32 [B] x2; target,
+        origins, directions, dcolor real [B, 3]."""
+        rt, b, dtype = self.rt, batch_rays, self.dtype
+        self.batch_rays = b
         self._picks = (rt.empty(b, np.int32), rt.empty(b, np.int32))
         self._target = rt.empty((b, 3), dtype)
         self._rays = (rt.empty((b, 3), dtype), rt.empty((b, 3), dtype))
         self._dcolor = rt.empty((b, 3), dtype)
-        self._loss = rt.zeros(2, dtype)
+
+    def _adapt_batch(self):
+        """Keep samples per step near target_samples: rays per step follow the
+        running mean of samples per ray, in multiples of 256 rays."""
+        cfg = self.config
+        per_ray = self.renderer.n_evaluated / self.batch_rays
+        self.samples_per_ray = 0.9 * self.samples_per_ray + 0.1 * per_ray
+        wanted = cfg.target_samples / max(self.samples_per_ray, 1e-3)
+        b = int(np.clip(round(wanted / 256) * 256, 256, cfg.max_batch_rays))
+        if abs(b - self.batch_rays) > 0.1 * self.batch_rays:
+            self._allocate(b)
 
     def step(self):
         """Enqueue one training step (returns at once)."""
         cfg, rays = self.config, self.renderer.rays
+        if self.grid is not None and self.step_count % cfg.grid_update_every == 0:
+            self.grid.update(self.field, self.step_count)
         image_index, pixel_index = rays.pick_pixels(
-            cfg.batch_rays, self.n_images, self.height * self.width, cfg.seed,
+            self.batch_rays, self.n_images, self.height * self.width, cfg.seed,
             self.step_count, out=self._picks)
         target = rays.gather_rgb(self.images, image_index, pixel_index, out=self._target)
         origins, directions = rays.from_pixels(image_index, pixel_index, self.poses,
@@ -92,6 +128,8 @@ class Trainer:
         self.renderer.backward(dcolor)
         self.optimizer.step(self.schedule(self.step_count))
         self.step_count += 1
+        if self.grid is not None and cfg.target_samples:
+            self._adapt_batch()
 
     def diagnose(self) -> str:
         """Name the first stage of the last step whose output is not finite.
@@ -122,5 +160,28 @@ class Trainer:
         return float(loss), float(mse)
 
 
-def config_dict(config: TrainConfig) -> dict:
-    return dataclasses.asdict(config)
+RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views
+
+
+def view_renderer(rt, field, bounds: SceneBounds, config: TrainConfig, grid=None) -> Renderer:
+    """A renderer for whole views: through the training grid (or, given none,
+    a grid rebuilt from the field, for a loaded checkpoint), with early ray
+    termination (colour error below RENDER_TRANSMITTANCE_STOP)."""
+    dtype = np.dtype(config.dtype)
+    if grid is None:
+        grid = make_grid(rt, dtype, bounds, config)
+        for _ in range(grid.warmup_updates if grid is not None else 0):
+            grid.update(field, 0)
+    return Renderer(rt, dtype, field, bounds, config.n_samples, grid,
+                    transmittance_stop=RENDER_TRANSMITTANCE_STOP)
+
+
+def make_grid(rt, dtype, bounds: SceneBounds, config: TrainConfig):
+    """The occupancy grid the config asks for, or None."""
+    if not config.grid_resolution:
+        return None
+    from .occupancy import OccupancyGrid
+
+    diagonal = float(np.linalg.norm(np.subtract(bounds.aabb[3:], bounds.aabb[:3])))
+    return OccupancyGrid(rt, dtype, bounds.aabb, config.grid_resolution,
+                         step_size=diagonal / config.march_steps_per_diagonal, seed=config.seed)

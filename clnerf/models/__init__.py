@@ -1,4 +1,5 @@
-"""Radiance-field models: a registry from model name to (config, field) classes.
+"""Radiance-field models: a registry from model name to its classes and the
+training settings it learns best with.
 
 A field maps sample positions (and directions) in the blocked layout to
 density ``sigma [S]`` and colour ``rgb [S, 3]``, and back-propagates the
@@ -9,10 +10,20 @@ gradients of those into its parameters. Every field offers::
     parameters() -> [(param, grad), ...]
 """
 
-from .ngp import NGPConfig, NGPField
-from .tiny import TinyConfig, TinyField
+from typing import NamedTuple
 
-MODELS = {"tiny": (TinyConfig, TinyField), "ngp": (NGPConfig, NGPField)}
+from .ngp import NGP_TRAINING, NGPConfig, NGPField
+from .tiny import TINY_TRAINING, TinyConfig, TinyField
+
+
+class ModelSpec(NamedTuple):
+    config: type  # the model's hyper-parameter dataclass
+    field: type  # the field class, built as field(rt, dtype, config, seed)
+    training: dict  # TrainConfig values this model trains best with
+
+
+MODELS = {"tiny": ModelSpec(TinyConfig, TinyField, TINY_TRAINING),
+          "ngp": ModelSpec(NGPConfig, NGPField, NGP_TRAINING)}
 
 
 def model_names() -> list[str]:

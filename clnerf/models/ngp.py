@@ -25,6 +25,13 @@ from ..field_head import FieldHead
 from ..mlp import MLP, MLPConfig
 
 
+# Training settings (clnerf.trainer.TrainConfig fields) this model learns
+# fastest with on 100x100 lego on two cores (the README has the figures).
+NGP_TRAINING = dict(batch_rays=2048, n_samples=32, lr=1e-2, lr_final=1e-3, decay_steps=2000,
+                    adam_eps=1e-15, adam_beta2=0.99, grid_resolution=64,
+                    grid_update_every=16, target_samples=1 << 16)
+
+
 @dataclass(frozen=True)
 class NGPConfig:
     """Hyper-parameters of the ngp model (JSON-able)."""

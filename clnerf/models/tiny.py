@@ -20,6 +20,12 @@ from ..field_head import DENSITY_DEFINES, RAW_FEATURES, FieldHead
 from ..mlp import MLP, MLPConfig
 
 
+# Training settings (clnerf.trainer.TrainConfig fields) this model learns
+# fastest with on 100x100 lego on two cores (the README has the figures).
+TINY_TRAINING = dict(batch_rays=1024, n_samples=64, lr=5e-3, lr_final=5e-4,
+                     decay_steps=3000, grid_resolution=0)
+
+
 @dataclass(frozen=True)
 class TinyConfig:
     """Hyper-parameters of the tiny model (JSON-able)."""
