@@ -60,10 +60,16 @@ class Adam(Stage):
         self.m = [self.rt.zeros(param.shape, self.dtype) for param, _ in self.params]
         self.v = [self.rt.zeros(param.shape, self.dtype) for param, _ in self.params]
         self.step_count = 0
+        self._finite = self.rt.zeros(1, self.dtype)  # the guard of unguarded steps
         self._step = self.kernel("adam_step")
 
-    def step(self, lr: float):
-        """Enqueue one Adam step at learning rate ``lr`` on every buffer."""
+    def step(self, lr: float, guard=None):
+        """Enqueue one Adam step at learning rate ``lr`` on every buffer.
+
+        guard: optional real [>= 1] device buffer (the step's loss); the step
+        is skipped on the device when guard[0] is not finite.
+        """
+        guard = self._finite if guard is None else guard
         self.step_count += 1
         real = self.dtype.type
         bias1 = 1.0 - self.beta1 ** self.step_count
@@ -71,7 +77,7 @@ class Adam(Stage):
         per_step = (real(lr), real(bias1), real(bias2))
         for (param, grad), m, v in zip(self.params, self.m, self.v):
             # param, grad, m, v: real [n] (flat views of one parameter tensor)
-            self.rt.launch(self._step, param.size, LOCAL_SIZE, param.size,
+            self.rt.launch(self._step, param.size, LOCAL_SIZE, param.size, guard,
                            param, grad, m, v, *self._constants, *per_step)
 
     def state_dict(self) -> dict:

@@ -24,18 +24,24 @@ Accumulation. Core OpenCL has no floating-point atomic add; two portable
 ways are built (``accumulate``):
 
 - ``"serial"``: one work-item owns a level and walks every sample block,
-  adding plainly; levels have disjoint rows, so nothing races. L-way
-  parallel: right for a CPU (2 cores here), wrong for a GPU.
+  adding plainly; levels have disjoint rows, so nothing races and no atomics
+  are needed. L-way parallel: plenty for a CPU, far too little for a GPU.
 - ``"atomic"``: one work-item per (sample block, level), adding with a
   compare-and-swap loop on the value's bits (int32 for float32; int64,
   ``cl_khr_int64_base_atomics``, for float64). Parallel in every sample:
-  right for a GPU.
+  the choice for a GPU (not measured here: no GPU was at hand).
 
-``"auto"`` takes serial on CPU devices and atomic elsewhere. On PoCL (2
-cores, S = 262144, L = 16, F = 2, T = 19, float32) serial took ~28 ms and
-atomic ~76 ms: a locked compare-and-swap costs ~20 cycles and waits for its
-cache line, where a plain add overlaps its misses. See the report in the
-module's tests for the measurement.
+``"auto"`` takes serial on CPU devices and atomic elsewhere. Measured on PoCL
+(2 cores, S = 262144, L = 16, F = 2, T = 19, float32, the 49 MB gradient
+zeroed first in both): serial 81 ms, atomic 343 ms for uniform positions
+(73 and 287 ms for samples along rays). A locked compare-and-swap costs
+~20 cycles and serialises the core's memory traffic, so the atomic kernel
+cannot overlap its cache misses; contention is not the issue on 2 cores.
+Per-work-group partial tables were not built: each group would need its own
+49 MB copy plus a reduction over all copies (a GPU has hundreds of groups),
+and the serial kernel is the one-copy, no-reduction limit of that scheme.
+Sorting (row, value) pairs would move ~67M pairs (0.5 GB) per step, several
+times the whole serial backward.
 """
 
 from __future__ import annotations

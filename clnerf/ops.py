@@ -232,5 +232,5 @@ def sh_encode(d):
     from .encoding_sh import SphericalHarmonicsEncoding
 
     st = stage(SphericalHarmonicsEncoding, real_of(d))
-    yb = st.forward(to_cl_blocked(d), d.shape[0])  # d: real [NB, 3, 16] -> y: real [NB, 16, 16]
-    return to_torch_blocked(yb, d.shape[0])
+    db = to_cl_blocked(d)  # d: real [NB, 3, 16]
+    return to_torch_blocked(st.forward(db, d.shape[0]), d.shape[0])  # y: real [NB, 16, 16]

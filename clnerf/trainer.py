@@ -126,7 +126,8 @@ class Trainer:
                                             cfg.seed, self.step_count, jitter=True)
         _, dcolor = self.loss_stage.forward(color, target, self._dcolor, self._loss)
         self.renderer.backward(dcolor)
-        self.optimizer.step(self.schedule(self.step_count))
+        # skipped on the device if the loss is not finite (see diagnose)
+        self.optimizer.step(self.schedule(self.step_count), guard=self._loss)
         self.step_count += 1
         if self.grid is not None and cfg.target_samples:
             self._adapt_batch()
@@ -135,7 +136,8 @@ class Trainer:
         """Name the first stage of the last step whose output is not finite.
 
         Reads back (waits for the queue) the buffers the step left behind, in
-        the order the step made them: parameters, sample positions, field
+        the order the step made them: parameters (as before the step: Adam
+        skips a step whose loss is not finite), sample positions, field
         density and colour, rendered colour, loss, parameter gradients.
         """
         params = self.field.parameters()

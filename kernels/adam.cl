@@ -16,6 +16,10 @@
  * invariant to the scale of the gradients, so the clamp changes the result
  * only where gradients beyond 2^60 differ among themselves; an infinite
  * gradient becomes a step of at most lr. A NaN gradient stays NaN.
+ *
+ * guard[0] is the step's loss: when it is not finite the step is skipped
+ * (nothing is written), so a diverged step leaves the parameters and moments
+ * as they were before it, for the trainer to diagnose.
  */
 
 #ifdef REAL_IS_DOUBLE
@@ -25,8 +29,9 @@
 #endif
 
 /* param, grad, m, v: real [n], flat views of one parameter tensor, its
- * gradient and its two moment estimates. */
+ * gradient and its two moment estimates; guard: real [>= 1]. */
 __kernel void adam_step(const int n,
+                        __global const real *guard,
                         __global real *param,
                         __global const real *grad,
                         __global real *m,
@@ -36,7 +41,7 @@ __kernel void adam_step(const int n,
                         const real lr, const real bias1, const real bias2)
 {
     const int i = get_global_id(0);
-    if (i >= n)
+    if (i >= n || !isfinite(guard[0]))
         return;
     const real g_raw = grad[i] + weight_decay * param[i];
     const real g = fabs(g_raw) > GRAD_MAX ? copysign((real)GRAD_MAX, g_raw) : g_raw;

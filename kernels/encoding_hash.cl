@@ -48,8 +48,8 @@ typedef int16 lane_mask;
 #define convert_real16 CLNERF_CAT(convert_, CLNERF_CAT(REAL, 16))
 
 /* PoCL 3.0 does not inline helpers into its several work-group variants of
- * a kernel, nor unroll these short loops by itself; forcing both halved the
- * forward time. */
+ * a kernel, nor unroll these short loops by itself: forcing the inlining
+ * halved the forward time, the unrolling took another ~20%. */
 #define INLINE inline __attribute__((always_inline))
 
 /* The eight corners of each lane's cell on one level: the index of the
@@ -108,8 +108,9 @@ INLINE cell_corners level_corners(__global const real16* x, int block, int level
 }
 
 /* table[e[lane]] for the 16 lanes. On an AVX-512 CPU (PoCL compiles for the
- * host) one vgatherdps instruction: ~30% faster forward than the 16 scalar
- * loads that LLVM makes of the portable form. */
+ * host) one vgatherdps instruction: the forward took 31 ms instead of 46 ms
+ * with the 16 scalar loads and inserts that LLVM makes of the portable form
+ * (S = 262144, L = 16, T = 19). float64 (the checking path) keeps that form. */
 #if defined(__AVX512F__) && !defined(REAL_IS_DOUBLE)
 typedef float avx512_floats __attribute__((vector_size(64)));
 typedef int avx512_ints __attribute__((vector_size(64)));

@@ -35,14 +35,19 @@ inline real16 sigmoid_grad(const real16 y)
     return e / ((1 + e) * (1 + e));
 }
 
+/* Clamps are written as comparisons, not fmin/fmax, so that a NaN passes
+ * through (fmin(NaN, c) = c would hide a diverged network from the loss). */
+inline real16 clamp_above(const real16 x, const real c) { return x > c ? (real16)(c) : x; }
+inline real16 clamp_below_zero(const real16 x) { return x < 0 ? (real16)(0) : x; }
+
 #if defined(DENSITY_TRUNC_EXP)
-inline real16 density(const real16 x) { return exp(fmin(x, (real)EXP_MAX)); }
-inline real16 density_grad(const real16 x) { return exp(fmin(x, (real)EXP_GRAD_MAX)); }
+inline real16 density(const real16 x) { return exp(clamp_above(x, (real)EXP_MAX)); }
+inline real16 density_grad(const real16 x) { return exp(clamp_above(x, (real)EXP_GRAD_MAX)); }
 #elif defined(DENSITY_SOFTPLUS)
-inline real16 density(const real16 x) { return log1p(exp(-fabs(x))) + fmax(x, (real)0); }
+inline real16 density(const real16 x) { return log1p(exp(-fabs(x))) + clamp_below_zero(x); }
 inline real16 density_grad(const real16 x) { return sigmoid(x); }
 #elif defined(DENSITY_RELU)
-inline real16 density(const real16 x) { return fmax(x, (real)0); }
+inline real16 density(const real16 x) { return clamp_below_zero(x); }
 inline real16 density_grad(const real16 x) { return select((real16)(0), (real16)(1), x > 0); }
 #else
 #error "field_head.cl: define DENSITY_TRUNC_EXP, DENSITY_SOFTPLUS or DENSITY_RELU"

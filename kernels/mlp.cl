@@ -46,7 +46,7 @@
 INLINE real16 activate(real16 z)
 {
 #if ACTIVATION == ACT_RELU
-    return z > (real16)(0) ? z : (real16)(0);
+    return z < (real16)(0) ? (real16)(0) : z; /* a NaN passes, as in torch */
 #elif ACTIVATION == ACT_SIGMOID
     return (real16)(1) / ((real16)(1) + exp(-z));
 #else

@@ -318,6 +318,17 @@ def test_op_follows_dtype_and_matches_reference(rng):
     assert table.grad.dtype == torch.float32 and table.grad.shape == table.shape
 
 
+def test_portable_gather_agrees_with_the_cpu_one(rt, rng):
+    """The float32 build on an AVX-512 CPU gathers with one instruction; the
+    portable form (what a GPU compiles) must give the same bits."""
+    x, table = positions(rng, 300, np.float32), random_table(MIXED, np.float32, rng)
+    portable = mutated_source("encoding_hash.cl",
+                              "#if defined(__AVX512F__) && !defined(REAL_IS_DOUBLE)", "#if 0")
+    got, _ = forward(rt, encoder(rt, np.float32, MIXED, source=portable), x, table)
+    want, _ = forward(rt, encoder(rt, np.float32, MIXED), x, table)
+    np.testing.assert_array_equal(got, want)
+
+
 # -- mutations -----------------------------------------------------------------------------
 
 

@@ -137,9 +137,10 @@ def test_bad_input_is_refused(rt):
 @pytest.mark.parametrize("density,old,new", [
     ("relu", "rgb + 3 * first + c, 3", "rgb + 3 * first, 3"),  # wrong colour index
     ("relu", "e / ((1 + e) * (1 + e))", "e / (1 + e)"),  # wrong sigmoid gradient
-    ("trunc_exp", "exp(fmin(x, (real)EXP_GRAD_MAX))", "exp(x)"),  # gradient unclamped
-    ("trunc_exp", "exp(fmin(x, (real)EXP_MAX))", "exp(fmin(x, (real)EXP_GRAD_MAX))"),
-    ("softplus", "log1p(exp(-fabs(x))) + fmax(x, (real)0)", "log1p(exp(-fabs(x)))"),
+    ("trunc_exp", "exp(clamp_above(x, (real)EXP_GRAD_MAX))", "exp(x)"),  # gradient unclamped
+    ("trunc_exp", "exp(clamp_above(x, (real)EXP_MAX))",
+     "exp(clamp_above(x, (real)EXP_GRAD_MAX))"),
+    ("softplus", "log1p(exp(-fabs(x))) + clamp_below_zero(x)", "log1p(exp(-fabs(x)))"),
     ("relu", "select((real16)(0), (real16)(1), x > 0)", "(real16)(1)"),  # relu gradient
     ("relu", "density_grad(x + density_bias)", "density_grad(x)"),  # bias dropped
     ("relu", "vstore16(select((real16)(0), dy, lane < count),", "vstore16(dy,"),  # padding unmasked
