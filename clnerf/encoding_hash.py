@@ -194,7 +194,6 @@ class HashEncoding(Stage):
         self.defines["GRAD_ATOMIC"] = int(self.accumulate == "atomic")
         self._forward_kernel = self.kernel("hash_encode_forward")
         self._backward_kernel = self.kernel("hash_encode_backward")
-        self._zero = np.zeros(1, self.dtype)  # fill pattern of the gradient
 
     def init_table(self, seed: int):
         """A fresh table on the device: real [rows, F], U(-1e-4, 1e-4)."""
@@ -233,9 +232,7 @@ class HashEncoding(Stage):
         # grad_table: real [rows, F]
         grad = output(self.rt, out, (self.config.n_rows, self.config.n_features),
                       self.dtype, "grad_table")
-        # enqueue_fill_buffer: ~6 ms for the default 49 MB table, where
-        # pyopencl's Array.fill kernel took ~95 ms on PoCL.
-        cl.enqueue_fill_buffer(self.rt.queue, grad.base_data, self._zero, 0, grad.nbytes)
+        self.rt.clear(grad)  # ~6 ms for the default 49 MB table
         if self.accumulate == "atomic":
             items, per_item, local = blocks, 1, ATOMIC_LOCAL
         else:

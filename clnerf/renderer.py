@@ -141,8 +141,8 @@ class Renderer:
         n = self.n_evaluated
         dsigma, drgb = self._dsigma[:n], self._drgb[:n]
         # Slots no ray covers receive no gradient from compositing: clear them.
-        dsigma.fill(0)
-        drgb.fill(0)
+        self.rt.clear(dsigma)
+        self.rt.clear(drgb)
         self.composite.backward(*self._saved, dcolor, self._no_grad, self._no_grad,
                                 out=(dsigma, drgb))
         self.field.backward(dsigma, drgb, n)

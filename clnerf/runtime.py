@@ -293,10 +293,15 @@ class Runtime:
         return cla.empty(self.queue, shape, dtype)
 
     def zeros(self, shape, dtype) -> cla.Array:
-        arr = self.empty(shape, dtype)
-        if arr.size:
-            arr.fill(0)
-        return arr
+        return self.clear(self.empty(shape, dtype))
+
+    def clear(self, array: cla.Array) -> cla.Array:
+        """Enqueue setting every element of ``array`` to zero; returns it.
+        (clEnqueueFillBuffer: ~15x faster on PoCL than pyopencl's fill kernel.)"""
+        if array.size:
+            cl.enqueue_fill_buffer(self.queue, array.base_data, np.zeros(1, np.uint8),
+                                   array.offset, array.nbytes)
+        return array
 
     def to_device(self, array) -> cla.Array:
         array = np.ascontiguousarray(array)
