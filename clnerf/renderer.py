@@ -58,8 +58,11 @@ class Renderer:
         self.grid, self.max_samples = grid, max_samples
         self.rays = Rays(rt, dtype)
         self.sampler = Sampler(rt, dtype)
-        stop = {"TRANSMITTANCE_STOP": transmittance_stop} if transmittance_stop else {}
-        self.composite = Composite(rt, dtype, **stop)
+        # trained by a colour loss only: the backward needs no opacity or depth terms
+        defines = {"COLOUR_LOSS_ONLY": True}
+        if transmittance_stop:
+            defines["TRANSMITTANCE_STOP"] = transmittance_stop
+        self.composite = Composite(rt, dtype, **defines)
         self.dtype = self.composite.dtype
         self.n_evaluated = 0  # samples the field ran over in the last forward
         self._n_rays = -1

@@ -151,7 +151,13 @@ __kernel void composite_backward(const int n_rays,
     const int start = packed_info[2 * r];
     const int end = start + packed_info[2 * r + 1];
     const real dc0 = dcolor[3 * r], dc1 = dcolor[3 * r + 1], dc2 = dcolor[3 * r + 2];
+#ifdef COLOUR_LOSS_ONLY
+    /* built for a loss on the colour alone: dL/dopacity = dL/ddepth = 0, and
+     * neither buffer is read */
+    const real dop = 0, ddep = 0;
+#else
     const real dop = dopacity[r], ddep = ddepth[r];
+#endif
 
     real tau_sum = 0, tau_comp = 0;
     int stop = end; /* the first sample dropped by early termination */

@@ -222,3 +222,16 @@ def test_broken_early_stop_is_caught(rt, rng, old, new):
                                data, upstream)
     errors = [rel_err(a, b) for a, b in zip(got + got_grads, want + want_grads)]
     assert max(errors) > 1e-6, "the broken kernel went unnoticed"
+
+
+def test_colour_loss_only_build_matches_zero_opacity_and_depth_gradients(rt, dtype, rng):
+    data = [ops.to_cl(x) for x in random_rays(rng, getattr(torch, dtype.name), 24, 12)]
+    general, colour_only = Composite(rt, dtype), Composite(rt, dtype, COLOUR_LOSS_ONLY=True)
+    dcolor = rt.to_device(rng.normal(size=(24, 3)).astype(dtype))
+    zero = rt.zeros(24, dtype)
+    # the colour-only build must not read these: NaN would show if it did
+    poison = rt.to_device(np.full(24, np.nan, dtype))
+    want = general.backward(*data, dcolor, zero, zero)[:2]
+    got = colour_only.backward(*data, dcolor, poison, poison)[:2]
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a.get(), b.get())
