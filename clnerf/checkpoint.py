@@ -9,9 +9,15 @@ Layout (all plain arrays, loaded with ``allow_pickle=False``)::
     adam_m/NNN, adam_v/NNN   Adam's moments, same order
     adam_step     int
 
-Writes are atomic: a temporary file in the same folder is written, flushed,
-fsynced and renamed over the old checkpoint, so a kill at any moment leaves
-either the old or the new checkpoint, never a torn one.
+Writes are atomic (:func:`atomic_file`): a temporary file in the same folder
+is written, flushed, fsynced and renamed over the old checkpoint, so a kill
+at any moment leaves either the old or the new checkpoint, never a torn one.
+
+Loading refuses, with a DataError naming the file and the array or field:
+a missing file, anything that is not a complete zip archive, arrays that
+would need pickle, another format or version, misnumbered, non-float or
+non-finite arrays. The run record's fields are checked by
+:mod:`clnerf.run_record`.
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +36,29 @@ from .errors import DataError
 
 FORMAT = "clnerf-checkpoint"
 CHECKPOINT_VERSION = 1
+NUMBERED = ("param", "adam_m", "adam_v")  # prefixes of the per-parameter arrays
+READ_ERRORS = (OSError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
+@contextmanager
+def atomic_file(path):
+    """Yield a binary file that replaces ``path`` only once it is complete:
+    written to a temporary file beside it, flushed, fsynced, then renamed
+    over ``path`` (and the folder fsynced). On an exception ``path`` is left
+    as it was and the temporary file removed."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=f"{path.suffix}.tmp",
+                               dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_folder(path.parent)
 
 
 def save_checkpoint(path, run: dict, params: list, adam_state: dict):
@@ -39,25 +70,13 @@ def save_checkpoint(path, run: dict, params: list, adam_state: dict):
         params: host arrays of the parameters.
         adam_state: ``Adam.state_dict()``.
     """
-    path = Path(path)
     arrays = {"format": np.array(FORMAT), "version": np.array(CHECKPOINT_VERSION),
               "run": np.array(json.dumps(run)), "adam_step": np.array(adam_state["step"])}
-    for k, p in enumerate(params):
-        arrays[f"param/{k:03d}"] = p
-    for key in ("m", "v"):
-        for k, a in enumerate(adam_state[key]):
-            arrays[f"adam_{key}/{k:03d}"] = a
-    fd, tmp = tempfile.mkstemp(prefix=".checkpoint-", suffix=".npz.tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    _fsync_folder(path.parent)
+    for prefix, group in zip(NUMBERED, (params, adam_state["m"], adam_state["v"])):
+        for k, a in enumerate(group):
+            arrays[f"{prefix}/{k:03d}"] = a
+    with atomic_file(path) as f:
+        np.savez(f, **arrays)
 
 
 def _fsync_folder(folder: Path):
@@ -72,7 +91,8 @@ def _fsync_folder(folder: Path):
 
 
 def load_checkpoint(path) -> dict:
-    """Read and check a checkpoint.
+    """Read and check a checkpoint (a file, or a run folder holding
+    ``checkpoint.npz``).
 
     Returns ``{"run": dict, "params": [ndarray], "adam": {"step", "m", "v"}}``.
 
@@ -86,29 +106,73 @@ def load_checkpoint(path) -> dict:
     if not path.is_file():
         raise DataError(f"{path}: no checkpoint there (expected a checkpoint.npz "
                         "written by `clnerf train`)")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {key: npz[key] for key in npz.files}
-    except ValueError as exc:  # object arrays need pickle, which is refused
-        raise DataError(f"{path}: holds pickled objects, which clnerf never loads ({exc})")
-    except (OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise DataError(f"{path}: not a readable .npz file ({exc})") from exc
-    if str(arrays.get("format", "")) != FORMAT:
+    arrays = _read_arrays(path)
+    if _scalar(arrays, "format", "U") != FORMAT:
         raise DataError(f"{path}: field 'format' is missing or not {FORMAT!r}: "
                         "not a clnerf checkpoint")
-    version = int(arrays.get("version", -1))
+    version = _scalar(arrays, "version", "iu")
     if version != CHECKPOINT_VERSION:
-        raise DataError(f"{path}: checkpoint version {version}, this clnerf reads "
-                        f"version {CHECKPOINT_VERSION}")
+        raise DataError(f"{path}: field 'version' is {version}, this clnerf reads checkpoint "
+                        f"version {CHECKPOINT_VERSION}: written by another version of clnerf")
+    adam_step = _scalar(arrays, "adam_step", "iu")
+    if adam_step is None or adam_step < 0:
+        raise DataError(f"{path}: field 'adam_step' is missing or not an integer >= 0")
+    params, m, v = (_numbered(arrays, prefix, path) for prefix in NUMBERED)
+    return {"run": _run_record(arrays, path), "params": params,
+            "adam": {"step": adam_step, "m": m, "v": v}}
+
+
+def _read_arrays(path: Path) -> dict:
+    """Every array in the archive ``path``, none of them unpickled."""
+    if not zipfile.is_zipfile(path):
+        raise DataError(f"{path}: not a .npz (zip) archive: truncated, or another kind of file")
     try:
-        run = json.loads(str(arrays["run"]))
-    except (KeyError, json.JSONDecodeError) as exc:
-        raise DataError(f"{path}: field 'run' is missing or not valid JSON") from exc
-    return {"run": run, "params": _numbered(arrays, "param"),
-            "adam": {"step": int(arrays.get("adam_step", 0)),
-                     "m": _numbered(arrays, "adam_m"), "v": _numbered(arrays, "adam_v")}}
+        with np.load(path, allow_pickle=False) as npz:
+            return {key: _read_array(npz, key, path) for key in npz.files}
+    except READ_ERRORS as exc:
+        raise DataError(f"{path}: damaged .npz archive ({exc})") from None
 
 
-def _numbered(arrays: dict, prefix: str) -> list:
-    keys = sorted(k for k in arrays if k.startswith(prefix + "/"))
-    return [arrays[k] for k in keys]
+def _read_array(npz, key: str, path: Path) -> np.ndarray:
+    try:
+        return npz[key]
+    except ValueError as exc:  # object arrays (they need pickle) or a damaged header
+        raise DataError(f"{path}: array '{key}' cannot be loaded ({exc}); clnerf loads "
+                        "plain numeric arrays only, never pickled objects") from None
+
+
+def _scalar(arrays: dict, key: str, kinds: str):
+    """The 0-d array ``key`` as a Python value if its dtype kind is in
+    ``kinds``, else None."""
+    value = arrays.get(key)
+    if value is None or value.shape != () or value.dtype.kind not in kinds:
+        return None
+    return value.item()
+
+
+def _run_record(arrays: dict, path: Path) -> dict:
+    text = _scalar(arrays, "run", "U")
+    try:
+        run = json.loads(text) if text is not None else None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: field 'run' is not valid JSON ({exc})") from None
+    if not isinstance(run, dict):
+        raise DataError(f"{path}: field 'run' is missing or not a JSON object")
+    return run
+
+
+def _numbered(arrays: dict, prefix: str, path: Path) -> list:
+    """The arrays ``prefix/000``, ``prefix/001``, ... in order, checked to be
+    numbered without gaps and to hold finite floating-point numbers."""
+    keys = [k for k in arrays if k.startswith(prefix + "/")]
+    expected = [f"{prefix}/{k:03d}" for k in range(len(keys))]
+    if set(keys) != set(expected):
+        raise DataError(f"{path}: arrays {prefix}/NNN are not numbered 000 to "
+                        f"{len(keys) - 1:03d}: damaged or from another version")
+    for key in expected:
+        if arrays[key].dtype.kind != "f":
+            raise DataError(f"{path}: array '{key}' holds {arrays[key].dtype}, "
+                            "expected floating-point numbers")
+        if not np.isfinite(arrays[key]).all():
+            raise DataError(f"{path}: array '{key}' holds non-finite values")
+    return [arrays[key] for key in expected]

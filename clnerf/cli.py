@@ -3,16 +3,35 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import sys
+import traceback
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ClnerfError, DataError, UsageError
+from .errors import ClnerfError, DataError, DeviceError, UsageError
 
 DEFAULT_MINUTES = 1.0
+DEBUG_HELP = "show the Python traceback of an error"
+INTERRUPTED = 130  # exit status of a run stopped by SIGINT or SIGTERM (saved first)
+EXIT_STATUS = f"""\
+exit status:
+  0    done
+  1    a failure: no usable device, a kernel build error, device memory
+       exhausted, a file that cannot be read or written, or an unexpected error
+  2    bad usage or data: arguments, dataset files, checkpoints
+  {INTERRUPTED}  training stopped by SIGINT or SIGTERM, after saving (--resume continues)
+"""
+RUN_FILES = ("checkpoint.npz", "metrics.jsonl", "psnr_vs_time.png", "config.json")
+RUN_SETTINGS = {  # train options that a run keeps for good (by dest), with their flags
+    "model": "--model", "batch_rays": "--batch-rays", "n_samples": "--samples", "lr": "--lr",
+    "seed": "--seed", "downscale": "--downscale", "background": "--background"}
+CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed")  # those TrainConfig overrides
+NEW_RUN_DEFAULTS = {"model": "tiny", "downscale": 1, "background": (1.0, 1.0, 1.0)}
+VIDEO_WRITERS = {".gif": (), ".mp4": ("av", "imageio_ffmpeg")}  # suffix: modules, any of
 
 
 def cmd_devices(args) -> int:
@@ -58,6 +77,27 @@ def _number(text: str, kind):
     return value
 
 
+def seed_value(text: str) -> int:
+    from .run_record import MAX_SEED
+
+    value = _number(text, int)
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2^64 - 1], got {text}")
+    return value
+
+
+def video_file(text: str) -> Path:
+    path = Path(text)
+    writers = VIDEO_WRITERS.get(path.suffix.lower())
+    if writers is None:
+        raise argparse.ArgumentTypeError(f"expected a .gif or .mp4 file name, got {text!r}")
+    if writers and not any(importlib.util.find_spec(name) for name in writers):
+        raise argparse.ArgumentTypeError(
+            f"writing {path.suffix} needs pyav or imageio-ffmpeg (pip install 'imageio[pyav]'); "
+            "or write a .gif")
+    return path
+
+
 def background_colour(text: str) -> tuple:
     named = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
     if text in named:
@@ -76,36 +116,41 @@ def cmd_train(args) -> int:
     """Train a radiance field; see `clnerf train --help`."""
     from .data import load_dataset
     from .runtime import Runtime
-    from .training import RunOptions, Run, read_run_checkpoint, train_config_from
+    from .run_record import train_config_from
+    from .training import RunOptions, Run, read_run_checkpoint
     from .trainer import TrainConfig
 
+    given = {dest: getattr(args, dest) for dest in RUN_SETTINGS if getattr(args, dest) is not None}
     resume = None
     if args.resume:
         resume = read_run_checkpoint(Path(args.resume) / "checkpoint.npz")
         config = train_config_from(resume["run"], resume["path"])
         data = resume["run"]["data"]
+        settings = {"model": config.model,
+                    **{dest: getattr(config, dest) for dest in CONFIG_SETTINGS},
+                    "downscale": data["downscale"], "background": tuple(data["background"])}
+        _refuse_changed_settings(given, settings)
         data_path = args.data or data["path"]
-        downscale, background = data["downscale"], tuple(data["background"])
         out = Path(args.out or args.resume)
     else:
         if not args.out:
             raise UsageError("train: --out DIR is required (or --resume DIR)")
         out = Path(args.out)
-        if (out / "checkpoint.npz").exists() or (out / "metrics.jsonl").exists():
-            if not args.force:
-                raise UsageError(f"{out} already holds a run: pass --force to overwrite it "
-                                 "or --resume to continue it")
-            for name in ("checkpoint.npz", "metrics.jsonl", "psnr_vs_time.png", "config.json"):
-                (out / name).unlink(missing_ok=True)
-        config = TrainConfig(model=args.model, seed=args.seed)
-        for key in ("batch_rays", "n_samples", "lr"):
-            if getattr(args, key) is not None:
-                setattr(config, key, getattr(args, key))
-        data_path, downscale, background = args.data, args.downscale, args.background
+        settings = {**NEW_RUN_DEFAULTS, **given}
+        config = TrainConfig.for_model(settings["model"], **{
+            dest: settings[dest] for dest in CONFIG_SETTINGS if dest in settings})
+        data_path = args.data
+    new_folder = resume is None or out.resolve() != Path(args.resume).resolve()
+    if new_folder:
+        _refuse_existing_run(out, args.force)
+    downscale, background = settings["downscale"], settings["background"]
     dataset = load_dataset(data_path, downscale, background,
-                           allow_outside=args.allow_outside, seed=args.seed,
+                           allow_outside=args.allow_outside, seed=config.seed,
                            progress=not args.quiet)
     rt = Runtime(args.device)
+    if new_folder and args.force:  # only now that the data and the device are good
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
     data_info = {"path": None if data_path is None else str(Path(data_path).resolve()),
                  "name": dataset.name, "downscale": downscale,
                  "background": [float(v) for v in background], "split_rule": dataset.split_rule}
@@ -127,12 +172,30 @@ def cmd_train(args) -> int:
                       "steps_per_s": round(steps_done / max(run.train_seconds, 1e-9), 2),
                       "test_psnr": round(final["psnr"], 3), "test_ssim": round(final["ssim"], 4),
                       "interrupted": final["interrupted"], "out": str(out)}))
-    return 130 if final["interrupted"] else 0
+    return INTERRUPTED if final["interrupted"] else 0
+
+
+def _refuse_changed_settings(given: dict, stored: dict):
+    """UsageError when options given to --resume differ from the run's own."""
+    changed = [f"{RUN_SETTINGS[dest]} {value} (the run has {stored[dest]})"
+               for dest, value in given.items() if value != stored[dest]]
+    if changed:
+        raise UsageError("--resume continues a run with its own settings; these options "
+                         f"differ from them: {', '.join(changed)}")
+
+
+def _refuse_existing_run(out: Path, force: bool):
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: a file is there, expected a folder")
+    if not force and any((out / name).exists() for name in RUN_FILES):
+        raise UsageError(f"{out} already holds a run: pass --force to overwrite it "
+                         "or --resume to continue it")
 
 
 def _checkpoint_renderer(args):
-    from .renderer import Renderer, SceneBounds
+    from .renderer import SceneBounds
     from .runtime import Runtime
+    from .trainer import view_renderer
     from .training import field_from_checkpoint, read_run_checkpoint
 
     path = Path(args.checkpoint)
@@ -141,8 +204,7 @@ def _checkpoint_renderer(args):
     field, config, run = field_from_checkpoint(rt, checkpoint)
     scene = run["scene"]
     bounds = SceneBounds(tuple(scene["aabb"]), scene["near"], scene["far"])
-    renderer = Renderer(rt, np.dtype(config.dtype), field, bounds, config.n_samples)
-    return renderer, run
+    return view_renderer(rt, field, bounds, config), config, run
 
 
 def cmd_eval(args) -> int:
@@ -151,10 +213,10 @@ def cmd_eval(args) -> int:
     from .metrics import psnr, ssim
     from .renderer import render_image
 
-    renderer, run = _checkpoint_renderer(args)
+    renderer, config, run = _checkpoint_renderer(args)
     scene, data = run["scene"], run["data"]
     dataset = load_dataset(args.data, data["downscale"], tuple(scene["background"]),
-                           allow_outside=args.allow_outside, progress=False)
+                           allow_outside=args.allow_outside, seed=config.seed, progress=False)
     if (dataset.height, dataset.width) != (scene["height"], scene["width"]):
         factor = data["downscale"] * dataset.height / scene["height"]
         if factor != int(factor) or dataset.width * data["downscale"] != factor * scene["width"]:
@@ -162,7 +224,8 @@ def cmd_eval(args) -> int:
                             f"downscale {data['downscale']}, the checkpoint was trained at "
                             f"{scene['height']}x{scene['width']}: no integer downscale matches")
         dataset = load_dataset(args.data, int(factor), tuple(scene["background"]),
-                               allow_outside=args.allow_outside, progress=False)
+                               allow_outside=args.allow_outside, seed=config.seed,
+                               progress=False)
     split = dataset.train if args.split == "train" else dataset.test
     scores, ssims = [], []
     for v in range(split.num_views):
@@ -186,7 +249,7 @@ def cmd_render(args) -> int:
     from .renderer import render_image
     from .training import orbit_poses, to_uint8
 
-    renderer, run = _checkpoint_renderer(args)
+    renderer, _, run = _checkpoint_renderer(args)
     scene = run["scene"]
     camera = scene["camera"]
     if args.orbit:
@@ -221,9 +284,9 @@ def cmd_render(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="clnerf",
-        description="Neural radiance fields trained and rendered by OpenCL kernels.")
-    parser.add_argument("--debug", action="store_true",
-                        help="show Python tracebacks for errors")
+        description="Neural radiance fields trained and rendered by OpenCL kernels.",
+        epilog=EXIT_STATUS, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", required=True)
     devices = sub.add_parser("devices", help="list OpenCL platforms and devices")
     devices.set_defaults(func=cmd_devices)
@@ -239,17 +302,21 @@ def build_parser() -> argparse.ArgumentParser:
     budget.add_argument("--minutes", type=positive_float,
                         help=f"training wall time (default {DEFAULT_MINUTES:g} without --steps)")
     budget.add_argument("--steps", type=positive_int, help="number of training steps")
-    train.add_argument("--downscale", type=positive_int, default=1,
-                       help="area-average images by this factor (must divide the size)")
-    train.add_argument("--model", choices=model_names(), default="tiny")
-    train.add_argument("--background", type=background_colour, default=(1.0, 1.0, 1.0),
-                       help="white, black or R,G,B: the colour behind transparent pixels")
+    train.add_argument("--downscale", type=positive_int,
+                       help="area-average images by this factor (must divide the size; "
+                            "default 1)")
+    train.add_argument("--model", choices=model_names(), help="default tiny")
+    train.add_argument("--background", type=background_colour,
+                       help="white, black or R,G,B: the colour behind transparent pixels "
+                            "(default white)")
     train.add_argument("--batch-rays", dest="batch_rays", type=positive_int)
     train.add_argument("--samples", dest="n_samples", type=positive_int,
                        help="samples per ray")
     train.add_argument("--lr", type=positive_float, help="initial learning rate")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--resume", metavar="DIR", help="continue the run in DIR")
+    train.add_argument("--seed", type=seed_value, help="default 0")
+    train.add_argument("--resume", metavar="DIR",
+                       help="continue the run in DIR with its own settings; --steps and "
+                            "--minutes count from the run's start")
     train.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
     train.add_argument("--checkpoint-every", type=positive_float, default=30.0, metavar="S",
                        help="seconds of training between checkpoints (default 30)")
@@ -270,7 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--orbit", type=positive_int, metavar="N",
                        help="N views on a circle around the scene")
     render.add_argument("--out", required=True, help="folder for the PNG frames")
-    render.add_argument("--video", help="also write the frames as FILE.gif or FILE.mp4")
+    render.add_argument("--video", type=video_file,
+                        help="also write the frames as FILE.gif or FILE.mp4")
     render.add_argument("--fps", type=positive_float, default=24.0)
     render.set_defaults(func=cmd_render)
 
@@ -279,22 +347,59 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--allow-outside", action="store_true",
                        help="accept image paths outside the dataset folder")
         p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
+
+    # `clnerf bench`: the benchmark tool (clnerf/bench/, also tools/bench.py)
+    from .bench.cli import add_bench_command
+
+    add_bench_command(sub)
+    for command in sub.choices.values():  # --debug also after the command name
+        command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                             help=DEBUG_HELP)
     return parser
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run the command line ``argv``; returns the exit status (EXIT_STATUS)."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse has printed the usage and what is wrong
+        return exc.code or 0
     try:
         return args.func(args)
-    except ClnerfError as exc:
-        if args.debug:
-            raise
-        print(f"clnerf: error: {exc}", file=sys.stderr)
-        return exc.exit_code
     except KeyboardInterrupt:
         print("clnerf: interrupted", file=sys.stderr)
-        return 130
+        return INTERRUPTED
+    except Exception as exc:
+        error = user_error(exc)
+        if args.debug:
+            traceback.print_exc()
+        print(f"clnerf: error: {error}", file=sys.stderr)
+        return error.exit_code
+
+
+def user_error(exc: Exception) -> ClnerfError:
+    """``exc`` as the user sees it: a ClnerfError as it is; running out of
+    memory and OS errors explained; anything else as unexpected, with a hint."""
+    if isinstance(exc, ClnerfError):
+        return exc
+    if is_out_of_memory(exc):
+        return DeviceError(f"out of memory ({exc}): train with a smaller --batch-rays or "
+                           "--samples, or pick a device with more memory (--device)")
+    if isinstance(exc, OSError):
+        return ClnerfError(f"{exc.filename}: {exc.strerror}" if exc.filename else str(exc))
+    return ClnerfError(f"unexpected {type(exc).__name__}: {exc} "
+                       "(rerun with --debug for the traceback)")
+
+
+def is_out_of_memory(exc: Exception) -> bool:
+    """Host memory, or an OpenCL allocation or resource failure."""
+    import pyopencl as cl
+
+    if isinstance(exc, MemoryError):
+        return True
+    return isinstance(exc, cl.Error) and exc.code in (
+        cl.status_code.MEM_OBJECT_ALLOCATION_FAILURE, cl.status_code.OUT_OF_RESOURCES,
+        cl.status_code.OUT_OF_HOST_MEMORY)
 
 
 if __name__ == "__main__":

@@ -86,6 +86,7 @@ class Trainer:
         self.background = rt.to_device(np.asarray(background, dtype))
         self.n_images, self.height, self.width = train.images.shape[:3]
         self.step_count = 0
+        self.samples_seen = 0  # network samples of all steps (forward, backward, Adam)
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
         self._loss = rt.zeros(2, dtype)  # real [2] (loss, mse)
         self._allocate(config.batch_rays)
@@ -126,6 +127,7 @@ class Trainer:
                                             cfg.seed, self.step_count, jitter=True)
         _, dcolor = self.loss_stage.forward(color, target, self._dcolor, self._loss)
         self.renderer.backward(dcolor)
+        self.samples_seen += self.renderer.n_evaluated
         # skipped on the device if the loss is not finite (see diagnose)
         self.optimizer.step(self.schedule(self.step_count), guard=self._loss)
         self.step_count += 1

@@ -21,11 +21,12 @@ import imageio.v3 as iio
 import numpy as np
 from tqdm import tqdm
 
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import atomic_file, load_checkpoint, save_checkpoint
 from .errors import DataError, NumericalError
 from .metrics import psnr, psnr_from_mse, ssim
-from .renderer import Renderer, SceneBounds, render_image
-from .trainer import TrainConfig, Trainer
+from .renderer import SceneBounds, render_image
+from .run_record import check_run_record, model_config_from, train_config_from
+from .trainer import TrainConfig, Trainer, view_renderer
 
 EVAL_CHUNK = 8192  # rays per evaluation batch
 FIRST_EVAL_S = 5.0  # training seconds of the first held-out evaluation
@@ -59,8 +60,8 @@ class Run:
         self.out.mkdir(parents=True, exist_ok=True)
         self.bounds = scene_bounds(dataset)
         self.trainer = Trainer(rt, dataset.train, self.bounds, dataset.background, config)
-        self.eval_renderer = Renderer(rt, self.trainer.renderer.dtype, self.trainer.field,
-                                      self.bounds, config.n_samples)
+        self.eval_renderer = view_renderer(rt, self.trainer.field, self.bounds, config,
+                                           self.trainer.grid)
         self.data_info = data_info
         self.train_seconds = 0.0
         self.next_eval_s = FIRST_EVAL_S
@@ -82,7 +83,16 @@ class Run:
                 "next_eval_s": self.next_eval_s}
 
     def save(self):
+        """Checkpoint the run, unless a parameter went non-finite (a NaN can
+        hide from the loss behind a ReLU): then raise, keeping the last good
+        checkpoint."""
         params = [p.get() for p, _ in self.trainer.field.parameters()]
+        for k, p in enumerate(params):
+            if not np.isfinite(p).all():
+                raise NumericalError(
+                    f"training diverged by step {self.trainer.step_count}: parameter {k} holds "
+                    f"non-finite values; the last good checkpoint is "
+                    f"{self.out / 'checkpoint.npz'}")
         save_checkpoint(self.out / "checkpoint.npz", self.run_record(), params,
                         self.trainer.optimizer.state_dict())
 
@@ -96,6 +106,7 @@ class Run:
         self.trainer.step_count = int(run["step"])
         self.train_seconds = float(run["train_seconds"])
         self.next_eval_s = float(run.get("next_eval_s", FIRST_EVAL_S))
+        drop_metrics_after(self.out / "metrics.jsonl", self.trainer.step_count)
 
     # -- logging ------------------------------------------------------------
     def log(self, row: dict):
@@ -206,8 +217,6 @@ def load_parameters(field, arrays: list, source):
         if tuple(array.shape) != tuple(param.shape):
             raise DataError(f"{source}: param/{k:03d} has shape {tuple(array.shape)}, "
                             f"the model expects {tuple(param.shape)}")
-        if not np.isfinite(array).all():
-            raise DataError(f"{source}: param/{k:03d} holds non-finite values")
         param.set(np.ascontiguousarray(array, dtype=param.dtype))
 
 
@@ -224,6 +233,27 @@ def save_side_by_side(path: Path, prediction: np.ndarray, truth: np.ndarray):
 def read_metrics(path) -> list[dict]:
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def drop_metrics_after(path: Path, step: int):
+    """Remove the rows of ``metrics.jsonl`` past ``step`` (logged by a run
+    killed after its last checkpoint) and any torn line, so that a run
+    resumed at ``step`` continues the log where its checkpoint stands."""
+    if not path.is_file():
+        return
+    lines = path.read_text().splitlines()
+    kept = [line for line, row_step in zip(lines, map(_step_of, lines))
+            if row_step is not None and row_step <= step]
+    if kept != lines:
+        with atomic_file(path) as f:
+            f.write("".join(line + "\n" for line in kept).encode())
+
+
+def _step_of(line: str) -> int | None:
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):  # a torn line (JSONDecodeError is a ValueError)
+        return None
 
 
 def plot_psnr_vs_time(metrics_path, png_path, title: str):
@@ -252,20 +282,11 @@ def plot_psnr_vs_time(metrics_path, png_path, title: str):
 
 
 def read_run_checkpoint(path) -> dict:
-    """load_checkpoint plus the path, for messages."""
+    """load_checkpoint plus the path, for messages, its run record checked."""
     checkpoint = load_checkpoint(path)
     checkpoint["path"] = str(path)
+    check_run_record(checkpoint["run"], path)
     return checkpoint
-
-
-def train_config_from(run: dict, source) -> TrainConfig:
-    """The TrainConfig stored in a checkpoint, validated."""
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    stored = run.get("train_config")
-    if not isinstance(stored, dict) or not set(stored) <= fields:
-        raise DataError(f"{source}: field 'run.train_config' is missing or has unknown keys "
-                        f"(expected a subset of {sorted(fields)})")
-    return TrainConfig(**stored)
 
 
 def orbit_camera(train) -> dict:
@@ -311,15 +332,8 @@ def field_from_checkpoint(rt, checkpoint: dict):
 
     run, source = checkpoint["run"], checkpoint["path"]
     config = train_config_from(run, source)
-    if config.model not in MODELS:
-        raise DataError(f"{source}: model {config.model!r} is unknown to this clnerf "
-                        f"(knows {sorted(MODELS)})")
-    config_cls, field_cls = MODELS[config.model]
-    try:
-        model_config = config_cls(**run["model_config"])
-    except (KeyError, TypeError) as exc:
-        raise DataError(f"{source}: field 'run.model_config' does not fit model "
-                        f"{config.model!r}: {exc}") from exc
+    model_config = model_config_from(run, config, source)
+    field_cls = MODELS[config.model].field
     field = field_cls(rt, np.dtype(config.dtype), model_config, seed=config.seed)
     load_parameters(field, checkpoint["params"], source)
     return field, config, run

@@ -238,7 +238,7 @@ def _image_path(folder: Path, file_path: str, where: str, allow_outside: bool) -
     if not allow_outside and os.path.commonpath([root, candidate]) != root:
         raise DataError(
             f"{where}: {file_path!r} is outside the dataset folder {root} "
-            "(pass allow_outside=True to accept it)"
+            "(pass --allow-outside, or allow_outside=True in Python, to accept it)"
         )
     options = (
         [candidate] if candidate.suffix.lower() == ".png" else [candidate, Path(f"{candidate}.png")]
