@@ -170,6 +170,7 @@ def cmd_train(args) -> int:
     steps_done = run.trainer.step_count
     print(json.dumps({"step": steps_done, "train_seconds": round(run.train_seconds, 2),
                       "steps_per_s": round(steps_done / max(run.train_seconds, 1e-9), 2),
+                      "samples_per_s": round(final["samples_per_s"]),
                       "test_psnr": round(final["psnr"], 3), "test_ssim": round(final["ssim"], 4),
                       "interrupted": final["interrupted"], "out": str(out)}))
     return INTERRUPTED if final["interrupted"] else 0

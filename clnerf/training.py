@@ -166,7 +166,9 @@ class Run:
                     self.log({"kind": "train", "step": trainer.step_count,
                               "seconds": round(self.train_seconds, 3), "loss": loss,
                               "psnr": round(psnr_from_mse(mse), 3),
-                              "lr": trainer.schedule(trainer.step_count - 1)})
+                              "lr": trainer.schedule(trainer.step_count - 1),
+                              "batch_rays": trainer.batch_rays,
+                              "samples_per_step": trainer.renderer.n_evaluated})
                 bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{psnr_from_mse(mse):.2f}",
                                 steps_per_s=f"{trainer.step_count / max(self.train_seconds, 1e-9):.1f}",
                                 refresh=False)
@@ -174,8 +176,9 @@ class Run:
                            round(self.train_seconds - start_seconds) - bar.n)
                 if self.train_seconds >= self.next_eval_s:
                     row = self._eval_row()
-                    bar.write(f"step {row['step']}  {row['seconds']:.1f} s  "
-                              f"held-out PSNR {row['psnr']:.2f} dB")
+                    if options.progress:
+                        bar.write(f"step {row['step']}  {row['seconds']:.1f} s  "
+                                  f"held-out PSNR {row['psnr']:.2f} dB")
                     self.next_eval_s *= EVAL_GROWTH
                 if self.train_seconds - last_checkpoint >= options.checkpoint_every_s:
                     self.save()
@@ -184,6 +187,9 @@ class Run:
         self.save()
         final = self._eval_row(write_renders=True)
         final["interrupted"] = bool(stopped())
+        # network samples (forward, backward and Adam) per second of this session
+        final["samples_per_s"] = trainer.samples_seen / max(self.train_seconds - start_seconds,
+                                                            1e-9)
         plot_psnr_vs_time(self.out / "metrics.jsonl", self.out / "psnr_vs_time.png",
                           title=f"clnerf {self.config.model} on {self.dataset.name}")
         return final
