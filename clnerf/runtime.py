@@ -24,6 +24,7 @@ machine without a GPU driver), then the first device of any kind.
 
 from __future__ import annotations
 
+import functools
 import os
 from pathlib import Path
 
@@ -58,9 +59,12 @@ def kernel_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "kernels"
 
 
+@functools.lru_cache(maxsize=None)
 def read_kernel_source(filename: str, body: str | None = None) -> str:
     """``common.h`` followed by ``kernels/<filename>`` (or by ``body``, a
-    replacement text for that file), as the build sees it."""
+    replacement text for that file), as the build sees it. Read once per
+    process: stages fetch their kernels on every call, and the same string
+    object keeps the program-cache lookup cheap."""
     folder = kernel_dir()
     if body is None:
         path = folder / filename

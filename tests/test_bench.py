@@ -1,0 +1,256 @@
+"""The benchmark tool: its exact references and torch twins, then one
+``clnerf bench --quick`` run whose report is checked for content."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from clnerf import reference
+from clnerf.bench import quadrature
+from clnerf.bench.cases import composite_dense, has_module
+from clnerf.bench.profiling import ProfiledRuntime, time_device
+from clnerf.bench.report import write_json
+from clnerf.bench.torch_models import TorchTiny
+from clnerf.blocked import to_blocked
+from clnerf.cli import main
+from clnerf.models.tiny import TinyConfig, TinyField
+
+ROOT = Path(__file__).resolve().parent.parent
+STAGES = {("rays", "forward"), ("sampling", "forward"), ("encoding_frequency", "forward"),
+          ("encoding_frequency", "backward"), ("mlp64", "forward"), ("mlp64", "backward"),
+          ("mlp256", "forward"), ("mlp256", "backward"), ("field_head", "forward"),
+          ("field_head", "backward"), ("composite", "forward"), ("composite", "backward"),
+          ("loss", "forward+backward"), ("adam", "step")}
+OPTIONAL_STAGES = {"encoding_hash": {("encoding_hash", "forward"), ("encoding_hash", "backward")},
+                   "encoding_sh": {("encoding_sh", "forward")}}  # module -> its stages
+# float32 against float64, normwise. The kernels' own rounding (arithmetic
+# error, same rounded inputs) is a few ulps, except in the hash grid, whose
+# float32 position-to-cell map resolves a cell fraction at the finest level
+# (2048 cells) only to ~2048 ulp(1) = 2.4e-4. With exact inputs (error) the
+# frequency encoding adds its phase error 2^(L-1) ulp(x) (L = 10: ~3e-5).
+ARITHMETIC_ERROR = {"encoding_hash": 1e-3}
+ERROR = 1e-3
+DEFAULT_ARITHMETIC_ERROR = 1e-5
+# -- exact references ---------------------------------------------------------------
+
+
+def test_integration_matrix_is_exact_for_polynomials():
+    nodes, weights, integration = quadrature.gauss_legendre_rule(8)
+    p = np.polynomial.Polynomial([0.3, -1.0, 2.0, 0.5, -0.7, 1.1, 0.2, -0.4])  # degree 7
+    assert np.allclose(integration @ p(nodes), p.integ()(nodes) - p.integ()(0), atol=1e-14)
+    assert math.isclose(weights @ p(nodes), p.integ()(1) - p.integ()(0), abs_tol=1e-14)
+
+
+def test_gauss_legendre_colour_matches_a_closed_form():
+    """One blob of constant colour: C = c (1 - T) + T b with the optical
+    depth T = exp(-tau) from erf."""
+    centre, std, peak, colour = (0.1, 0.0, 0.2), 0.2, 5.0, np.array([0.3, 0.6, 0.9])
+    blob = quadrature.GaussianBlobs(blobs=((centre, std, peak, tuple(colour)),))
+    rays = quadrature.crossing_rays(16)
+    exact = []
+    for o, d, t0, t1 in zip(rays.origins, rays.directions, rays.t_near, rays.t_far):
+        t_closest = (np.array(centre) - o) @ d
+        miss2 = np.sum((o + t_closest * d - centre) ** 2)
+        scale = std * math.sqrt(2)
+        tau = (peak * math.exp(-miss2 / (2 * std**2)) * std * math.sqrt(math.pi / 2)
+               * (math.erf((t1 - t_closest) / scale) - math.erf((t0 - t_closest) / scale)))
+        exact.append(colour * (1 - math.exp(-tau)) + math.exp(-tau) * quadrature.BACKGROUND)
+    assert np.abs(blob.exact_colour(rays) - np.array(exact)).max() < 1e-13
+
+
+@pytest.mark.parametrize("field", [quadrature.GaussianBlobs(), quadrature.GaussianSlab(1e4)],
+                         ids=lambda f: f"{f.name}-{f.stiffness:g}")
+def test_gauss_legendre_colour_has_converged(field):
+    rays = quadrature.crossing_rays(16)
+    fine = quadrature.gauss_legendre_colour(field.sigma_rgb, rays, quadrature.BACKGROUND,
+                                            panels=2 * quadrature.GL_PANELS)
+    assert np.abs(field.exact_colour(rays) - fine).max() < 1e-12
+
+
+def test_sphere_closed_form_matches_fine_compositing():
+    """Fine midpoint compositing converges to the closed form at first order
+    (the step): 2e5 samples per ray leave ~1e-5."""
+    field = quadrature.SphereStep(10)
+    rays = quadrature.crossing_rays(16)
+    n = 200_000
+    dt = ((rays.t_far - rays.t_near) / n)[:, None]
+    x = quadrature.points_on(rays, rays.t_near[:, None] + dt * (np.arange(n) + 0.5))
+    inside = ((x - np.array(field.centre)) ** 2).sum(-1) < field.radius**2
+    depth = np.where(inside, quadrature.sigma_for(field.stiffness), 0.0) * dt
+    weights = np.exp(-(np.cumsum(depth, 1) - depth)) * -np.expm1(-depth)
+    colour = ((weights[..., None] * field.wave.colour(x)).sum(1)
+              + np.exp(-depth.sum(1))[:, None] * quadrature.BACKGROUND)
+    assert np.abs(field.exact_colour(rays) - colour).max() < 5e-5
+
+
+def test_observed_order_fits_the_slope_above_the_floor():
+    points = [{"samples_per_ray": n, "mean_samples": n, "error": 3.0 * n**-2.0}
+              for n in (4, 8, 16, 32)]
+    points += [{"samples_per_ray": 1 << k, "mean_samples": 1 << k, "error": 1e-7}
+               for k in (6, 7)]  # at the float32 floor
+    order, fit = quadrature.observed_order(points, np.float32)
+    assert abs(order - 2.0) < 1e-9 and fit == [4, 32]
+    assert quadrature.observed_order(points[-3:], np.float32) == (None, None)
+
+
+# -- torch twins and timing -----------------------------------------------------------
+
+
+def test_composite_dense_matches_the_reference(rng):
+    rays, n = 5, 7
+    sigma = torch.tensor(rng.exponential(2.0, rays * n))
+    rgb = torch.tensor(rng.random((rays * n, 3)))
+    t_start = torch.tensor(np.sort(rng.uniform(2, 6, (rays, n)), 1).reshape(-1))
+    t_end = t_start + torch.tensor(rng.uniform(0, 0.3, rays * n))
+    bg = torch.tensor(rng.random(3))
+    packed = torch.tensor([[r * n, n] for r in range(rays)])
+    expected = reference.composite(sigma, rgb, t_start, t_end, packed, bg)
+    got = composite_dense(sigma.reshape(rays, n), rgb.reshape(rays, n, 3),
+                          t_start.reshape(rays, n), t_end.reshape(rays, n), bg)
+    for a, b in zip(got, expected):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_torch_tiny_is_the_same_model(rt, rng):
+    """The torch twin with the OpenCL model's parameters gives its outputs."""
+    config = TinyConfig(pos_freqs=4, width=32, depth=3, skip=2)
+    field = TinyField(rt, np.float64, config, seed=3)
+    twin = TorchTiny(config).double()
+    params = [p.get() for p, _ in field.parameters()]
+    with torch.no_grad():
+        for layer, weight, bias in zip(twin.layers, params[::2], params[1::2]):
+            layer.weight.copy_(torch.from_numpy(weight))
+            layer.bias.copy_(torch.from_numpy(bias))
+    n = 50
+    x = rng.uniform(-1, 1, (n, 3))
+    sigma, rgb = field.forward(rt.to_device(to_blocked(x)), rt.to_device(to_blocked(x)), n)
+    twin_sigma, twin_rgb = twin(torch.from_numpy(x))
+    assert np.allclose(sigma.get(), twin_sigma.detach().numpy(), rtol=1e-10)
+    assert np.allclose(rgb.get(), twin_rgb.detach().numpy(), rtol=1e-10)
+
+
+def test_profiled_runtime_adds_build_options_and_records_events():
+    rt = ProfiledRuntime(build_options=("-cl-fast-relaxed-math",))
+    source = ("__kernel void flag(__global int *out) {\n#ifdef __FAST_RELAXED_MATH__\n"
+              "out[0] = 1;\n#else\nout[0] = 0;\n#endif\n}\n")
+    kernel = rt.kernel("flag.cl", "flag", source=source)
+    out = rt.zeros(1, np.int32)
+    with rt.recording() as events:
+        rt.launch(kernel, 1, 1, out)
+    assert len(events) == 1 and out.get()[0] == 1
+    device, wall = time_device(rt, lambda: rt.launch(kernel, 1, 1, out), warmup=1, repeats=3)
+    assert 0 < device.min_s <= device.median_s and wall.repeats == 3
+
+
+def test_json_report_is_strict(tmp_path):
+    write_json({"kernels": [{"error": float("nan"), "median_s": 1e-3}], "inf": float("inf")},
+               tmp_path / "r.json")
+    assert json.loads((tmp_path / "r.json").read_text()) == {
+        "kernels": [{"error": None, "median_s": 1e-3}], "inf": None}
+
+
+def test_bad_sections_are_a_usage_error(capsys):
+    assert main(["bench", "--quick", "--sections", "kernels,speed"]) == 2
+    assert "unknown speed" in capsys.readouterr().err
+
+
+# -- one quick run ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    """``tools/bench.py --quick`` once: (report, Markdown text, output folder, stdout)."""
+    out = tmp_path_factory.mktemp("bench")
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "bench.py"), "--quick", "--quiet",
+                           "--json", str(out / "bench.json"), "--markdown", str(out / "bench.md")],
+                          capture_output=True, text=True, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    report = json.loads((out / "bench.json").read_text())
+    return report, (out / "bench.md").read_text(), out, done.stdout
+
+
+def finite_positive(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+
+
+def test_report_describes_the_device(quick):
+    report = quick[0]
+    device = report["device"]
+    for key in ("name", "platform", "driver_version", "compute_units",
+                "preferred_vector_width_float", "preferred_vector_width_double", "fp64"):
+        assert key in device, key
+    ceilings = report["ceilings"]
+    assert finite_positive(ceilings["peak_gflops"]["float32"])
+    assert finite_positive(ceilings["copy_gbps"])
+    assert report["mode"] == "quick" and report["schema"] == "clnerf-bench/1"
+
+
+def test_every_stage_is_timed_and_checked(quick):
+    kernels = quick[0]["kernels"]
+    expected = STAGES.union(*(stages for module, stages in OPTIONAL_STAGES.items()
+                              if has_module(module)))
+    assert {(k["stage"], k["direction"]) for k in kernels} == expected
+    for k in kernels:
+        name = f"{k['stage']} {k['direction']} {k['dtype']} {k['build_options']}"
+        assert finite_positive(k["median_s"]) and finite_positive(k["min_s"]), name
+        assert k["min_s"] <= k["median_s"], name
+        assert finite_positive(k.get("gflops", k.get("gbps"))), name
+        assert ("gflops" in k) == k["stage"].startswith("mlp"), name
+        assert finite_positive(k["fraction_of_peak"]), name
+        assert finite_positive(k["torch_median_s"]) and finite_positive(k["torch_ratio"]), name
+        assert math.isclose(k["torch_ratio"], k["torch_median_s"] / k["median_s"]), name
+        assert 0 <= k["error"] < ERROR, name
+        assert k["arithmetic_error"] < ARITHMETIC_ERROR.get(k["stage"],
+                                                           DEFAULT_ARITHMETIC_ERROR), name
+    assert {k["build_options"] for k in kernels} == {"", "-cl-fast-relaxed-math"}
+
+
+def test_work_precision_errors_fall_with_samples(quick):
+    entries = quick[0]["work_precision"]
+    fields = {(e["field"], e["stiffness"]) for e in entries}
+    assert {name for name, _ in fields} == {"gaussian_blobs", "gaussian_slab", "sphere_step"}
+    assert {s for name, s in fields if name == "gaussian_slab"} == {1, 100, 1e4}
+    assert {"midpoint", "stratified"} <= {e["sampler"] for e in entries}
+    for e in entries:
+        points = e["points"]
+        assert [p["samples_per_ray"] for p in points] == sorted(p["samples_per_ray"]
+                                                               for p in points)
+        assert all(finite_positive(p["seconds"]) and finite_positive(p["error"])
+                   for p in points)
+        assert points[-1]["error"] < points[0]["error"] / 20, (e["field"], e["sampler"])
+    smooth = next(e for e in entries if e["field"] == "gaussian_blobs"
+                  and e["sampler"] == "midpoint")
+    assert 1.7 < smooth["order"] < 2.3  # the midpoint rule is second order
+    step = next(e for e in entries if e["field"] == "sphere_step" and e["sampler"] == "midpoint")
+    assert 0.7 < step["order"] < 1.7  # a step costs an order
+
+
+def test_training_curves_of_both_backends(quick):
+    training = quick[0]["training"]
+    assert {(t["model"], t["backend"]) for t in training} >= {("tiny", "opencl"),
+                                                                ("tiny", "torch")}
+    for t in training:
+        curve = t["curve"]
+        seconds = [p["seconds"] for p in curve]
+        assert seconds[0] == 0 and seconds == sorted(seconds) and len(curve) >= 3
+        assert all(math.isfinite(p["psnr"]) for p in curve)
+        assert curve[-1]["psnr"] > curve[0]["psnr"] + 2, t["backend"]
+        assert finite_positive(t["samples_per_s"])
+
+
+def test_markdown_plots_and_summary(quick):
+    report, text, out, stdout = quick
+    for heading in ("### Ceilings", "### Stages", "### Quadrature work-precision",
+                    "### Training"):
+        assert heading in text
+    assert text.count("| mlp256 |") == 4  # forward and backward, two builds each
+    for name in ("work_precision_samples.png", "work_precision_seconds.png",
+                 "training_psnr.png"):
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    assert report["device"]["name"] in stdout and "ceilings:" in stdout
