@@ -30,7 +30,7 @@ RUN_SETTINGS = {  # train options that a run keeps for good (by dest), with thei
     "model": "--model", "batch_rays": "--batch-rays", "n_samples": "--samples", "lr": "--lr",
     "seed": "--seed", "downscale": "--downscale", "background": "--background"}
 CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed")  # those TrainConfig overrides
-NEW_RUN_DEFAULTS = {"model": "tiny", "downscale": 1, "background": (1.0, 1.0, 1.0)}
+NEW_RUN_DEFAULTS = {"model": "ngp", "downscale": 1, "background": (1.0, 1.0, 1.0)}
 VIDEO_WRITERS = {".gif": (), ".mp4": ("av", "imageio_ffmpeg")}  # suffix: modules, any of
 
 
@@ -306,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--downscale", type=positive_int,
                        help="area-average images by this factor (must divide the size; "
                             "default 1)")
-    train.add_argument("--model", choices=model_names(), help="default tiny")
+    train.add_argument("--model", choices=model_names(), help="default ngp")
     train.add_argument("--background", type=background_colour,
                        help="white, black or R,G,B: the colour behind transparent pixels "
                             "(default white)")

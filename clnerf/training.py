@@ -2,8 +2,8 @@
 checkpoints, renders and the PSNR-against-time plot.
 
 Training time counts only the steps (evaluation, checkpoints and renders are
-excluded). Held-out PSNR is measured on a geometric schedule of training
-seconds (and at the end), so a curve of quality against time comes out of
+excluded). Held-out PSNR is measured at fixed training times
+(5, 10, 20, 30, 60, 120, 180, 300 s, then every 5 minutes, and at the end), so a curve of quality against time comes out of
 every run. SIGINT and SIGTERM stop the loop after the current step; the run
 is then saved as at a normal end.
 """
@@ -29,8 +29,19 @@ from .run_record import check_run_record, model_config_from, train_config_from
 from .trainer import TrainConfig, Trainer, view_renderer
 
 EVAL_CHUNK = 8192  # rays per evaluation batch
-FIRST_EVAL_S = 5.0  # training seconds of the first held-out evaluation
-EVAL_GROWTH = 2.0  # each later evaluation after this factor more training time
+# Training seconds of the held-out evaluations: round times that runs of any
+# length share (so curves compare), then every EVAL_EVERY_S.
+EVAL_TIMES_S = (5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 180.0, 300.0)
+EVAL_EVERY_S = 300.0
+FIRST_EVAL_S = EVAL_TIMES_S[0]
+
+
+def next_eval_time(seconds: float) -> float:
+    """The first evaluation time after ``seconds`` of training."""
+    for t in EVAL_TIMES_S:
+        if t > seconds:
+            return t
+    return (seconds // EVAL_EVERY_S + 1) * EVAL_EVERY_S
 
 
 @dataclasses.dataclass
@@ -149,10 +160,12 @@ class Run:
                    unit="step" if max_steps is not None else "s", disable=not options.progress,
                    dynamic_ncols=True, leave=False)
         start_seconds = self.train_seconds
+        def budget_spent() -> bool:
+            return (self.train_seconds >= budget_s
+                    or (max_steps is not None and trainer.step_count >= max_steps))
+
         with stop_on_signals() as stopped:
-            while (not stopped()
-                   and self.train_seconds < budget_s
-                   and (max_steps is None or trainer.step_count < max_steps)):
+            while not stopped() and not budget_spent():
                 t0 = time.perf_counter()
                 trainer.step()
                 loss, mse = trainer.last_loss()  # waits for the step
@@ -174,12 +187,12 @@ class Run:
                                 refresh=False)
                 bar.update(1 if max_steps is not None else
                            round(self.train_seconds - start_seconds) - bar.n)
-                if self.train_seconds >= self.next_eval_s:
+                if self.train_seconds >= self.next_eval_s and not budget_spent():
                     row = self._eval_row()
                     if options.progress:
                         bar.write(f"step {row['step']}  {row['seconds']:.1f} s  "
                                   f"held-out PSNR {row['psnr']:.2f} dB")
-                    self.next_eval_s *= EVAL_GROWTH
+                    self.next_eval_s = next_eval_time(self.train_seconds)
                 if self.train_seconds - last_checkpoint >= options.checkpoint_every_s:
                     self.save()
                     last_checkpoint = self.train_seconds

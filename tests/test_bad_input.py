@@ -23,7 +23,7 @@ from clnerf.data.cameras import look_at
 from clnerf.run_record import TRAIN_CONFIG_RULES
 from clnerf.trainer import TrainConfig
 
-FAST = ["--batch-rays", "64", "--samples", "8", "--quiet"]
+FAST = ["--model", "tiny", "--batch-rays", "64", "--samples", "8", "--quiet"]
 SIZE = 8  # fixture images are SIZE x SIZE
 TRAIN_JSON = "transforms_train.json"
 

@@ -11,7 +11,7 @@ import pytest
 from clnerf.checkpoint import load_checkpoint
 from clnerf.cli import main
 
-FAST = ["--batch-rays", "256", "--samples", "16", "--quiet"]
+FAST = ["--model", "tiny", "--batch-rays", "256", "--samples", "16", "--quiet"]
 
 
 def run_cli(capsys, *argv) -> dict:

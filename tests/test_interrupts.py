@@ -24,7 +24,7 @@ from clnerf.errors import DataError
 from clnerf.training import RunOptions, drop_metrics_after, read_metrics
 
 REPO = Path(__file__).resolve().parent.parent
-FAST = ["--batch-rays", "256", "--samples", "16", "--quiet"]
+FAST = ["--model", "tiny", "--batch-rays", "256", "--samples", "16", "--quiet"]
 START_TIMEOUT_S = 60  # imports, the built-in scene and kernel builds, on a busy machine
 RUN = {"train_config": {}, "step": 1}
 

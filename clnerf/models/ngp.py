@@ -15,14 +15,16 @@ network's backward. No gradient flows into positions or directions.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from ..blocked import BLOCK, n_blocks
 from ..encoding_hash import HashEncoding, HashEncodingConfig
 from ..encoding_sh import N_OUTPUTS as SH_FEATURES
 from ..encoding_sh import SphericalHarmonicsEncoding
-from ..field_head import FieldHead
+from ..field_head import DENSITY_DEFINES, FieldHead
 from ..mlp import MLP, MLPConfig
+from .checks import refuse_invalid
 
 
 # Training settings (clnerf.trainer.TrainConfig fields) this model learns
@@ -40,13 +42,26 @@ class NGPConfig:
     n_features: int = 2  # features per level
     log2_table_size: int = 17  # at most 2^T table rows per level
     min_resolution: int = 16  # cells per axis of the coarsest level
-    max_resolution: int = 512  # cells per axis of the finest level
+    max_resolution: int = 256  # cells per axis of the finest level (lego 100x100: 256
+    # reached 32.4 dB in 120 s where 512 reached 31.5; 128 did as well as 256)
     density_width: int = 64  # hidden width of the density network (one hidden layer)
     geo_features: int = 16  # density network outputs; feature 0 is the raw density
     colour_width: int = 64  # hidden width of the colour network
     colour_depth: int = 2  # hidden layers of the colour network
     density: str = "trunc_exp"  # density activation: trunc_exp, softplus or relu
     density_bias: float = 0.0  # added to the raw density before the activation
+
+    def __post_init__(self):
+        """Refuse values the field cannot be built with (ValueError)."""
+        self.hash_config()  # checks the grid's fields
+        refuse_invalid(self, (
+            (self.density_width >= 1, "density_width must be >= 1"),
+            (self.geo_features >= 1, "geo_features must be >= 1"),
+            (self.colour_width >= 1, "colour_width must be >= 1"),
+            (self.colour_depth >= 1, "colour_depth must be >= 1"),
+            (self.density in DENSITY_DEFINES, f"density must be one of {sorted(DENSITY_DEFINES)}"),
+            (math.isfinite(self.density_bias), "density_bias must be finite"),
+        ))
 
     def hash_config(self) -> HashEncodingConfig:
         return HashEncodingConfig(self.n_levels, self.n_features, self.log2_table_size,

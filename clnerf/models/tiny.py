@@ -18,6 +18,7 @@ from ..blocked import BLOCK, n_blocks
 from ..encoding_frequency import MAX_FREQS, FrequencyEncoding
 from ..field_head import DENSITY_DEFINES, RAW_FEATURES, FieldHead
 from ..mlp import MLP, MLPConfig
+from .checks import refuse_invalid
 
 
 # Training settings (clnerf.trainer.TrainConfig fields) this model learns
@@ -39,7 +40,7 @@ class TinyConfig:
 
     def __post_init__(self):
         """Refuse values the field cannot be built with (ValueError)."""
-        problems = [message for holds, message in (
+        refuse_invalid(self, (
             (0 <= self.pos_freqs <= MAX_FREQS, f"pos_freqs must be in [0, {MAX_FREQS}]"),
             (self.width >= 1, "width must be >= 1"),
             (self.depth >= 1, "depth must be >= 1"),
@@ -47,9 +48,7 @@ class TinyConfig:
              "skip must be None or in [1, depth]"),
             (self.density in DENSITY_DEFINES, f"density must be one of {sorted(DENSITY_DEFINES)}"),
             (math.isfinite(self.density_bias), "density_bias must be finite"),
-        ) if not holds]
-        if problems:
-            raise ValueError(f"{'; '.join(problems)} (got {self})")
+        ))
 
 
 class TinyField:
