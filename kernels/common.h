@@ -31,6 +31,20 @@ typedef CLNERF_CAT(REAL, 16) real16;
 #define BLOCK 16
 #define BLOCKED_INDEX(n, f, F) ((((n) / BLOCK) * (F) + (f)) * BLOCK + (n) % BLOCK)
 
+/* A per-lane mask of a real16 (for select and ?:), and the lanes of sample
+ * block `block` that hold samples (index < n_samples): padding lanes false. */
+#ifdef REAL_IS_DOUBLE
+typedef long16 lane_mask;
+#else
+typedef int16 lane_mask;
+#endif
+
+inline __attribute__((always_inline)) lane_mask sample_lanes(int block, int n_samples)
+{
+    const lane_mask lane = (lane_mask)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    return lane < (lane_mask)(n_samples - block * BLOCK);
+}
+
 /* ---- Counter-based RNG: Philox4x32-10 (Salmon et al., SC'11; Random123) ----
  * philox4x32_10(counter, key) is a keyed bijection of a 128-bit counter, so a
  * random number is a pure function of (key, counter): work-items draw

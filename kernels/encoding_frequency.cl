@@ -18,21 +18,6 @@
 
 #define N_BLOCKS_OUT (INCLUDE_INPUT + 2 * N_FREQS)
 
-#ifdef REAL_IS_DOUBLE
-typedef long16 lane_mask;
-#else
-typedef int16 lane_mask;
-#endif
-
-/* Lanes of block `block` that hold samples (index < n_samples), as a mask
- * for select(): true lanes keep their value, padding lanes give 0. */
-inline lane_mask sample_lanes(int block, int n_samples)
-{
-    const lane_mask lane =
-        (lane_mask)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    return lane < (lane_mask)(n_samples - block * BLOCK);
-}
-
 /* Row (of 16 lanes) of feature block j, dimension dim, in block `block` of
  * the output [NB, F, 16]. */
 inline int out_row(int block, int j, int dim, int n_dims)

@@ -40,11 +40,6 @@ __constant int level_resolution[N_LEVELS] = {LEVEL_RESOLUTIONS};
 __constant int level_offset[N_LEVELS] = {LEVEL_OFFSETS};
 __constant int level_hashed[N_LEVELS] = {LEVEL_HASHED};
 
-#ifdef REAL_IS_DOUBLE
-typedef long16 lane_mask;
-#else
-typedef int16 lane_mask;
-#endif
 #define convert_real16 CLNERF_CAT(convert_, CLNERF_CAT(REAL, 16))
 
 /* PoCL 3.0 does not inline helpers into its several work-group variants of
@@ -131,14 +126,6 @@ INLINE real16 gather16(__global const real* table, uint16 e)
                     table[e.sc], table[e.sd], table[e.se], table[e.sf]);
 }
 #endif
-
-/* Lanes of block `block` that hold samples (index < n_samples). */
-INLINE lane_mask sample_lanes(int block, int n_samples)
-{
-    const lane_mask lane =
-        (lane_mask)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    return lane < (lane_mask)(n_samples - block * BLOCK);
-}
 
 /* Global range (NB, L): work-item (block, level). Padding lanes give 0. */
 __kernel void hash_encode_forward(const int n_samples,

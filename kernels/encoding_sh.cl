@@ -17,20 +17,6 @@
 
 #define SH_OUTPUTS 16
 
-#ifdef REAL_IS_DOUBLE
-typedef long16 lane_mask;
-#else
-typedef int16 lane_mask;
-#endif
-
-/* Lanes of block `block` that hold samples (index < n_samples). */
-inline lane_mask sample_lanes(int block, int n_samples)
-{
-    const lane_mask lane =
-        (lane_mask)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-    return lane < (lane_mask)(n_samples - block * BLOCK);
-}
-
 __kernel void sh_encode_forward(const int n_samples,
                                 __global const real16* restrict d,
                                 __global real16* restrict sh)
