@@ -321,15 +321,17 @@ def assert_mlp_matches(mlp, y, dx, n, want, tol):
         assert err <= tol, (index, err)
 
 
-@pytest.mark.parametrize("config,n", [
-    # the tiny-NeRF MLP: 8 x 256, encoded input (3 + 3 * 2 * 6) again into layer 5
-    (MLPConfig(39, 256, 8, 4, skip=5), 33),
-    (MLPConfig(7, 33, 3, 5, skip=2, output_activation="sigmoid"), 41),
-    (MLPConfig(3, 16, 1, 1, skip=None, hidden_activation="sigmoid"), 1),
+@pytest.mark.parametrize("config,n,dtype", [
+    # the tiny-NeRF MLP: 8 x 256, encoded input (3 + 3 * 2 * 6) again into layer 5;
+    # float64 only: with ~67k relu units some masks flip between float32 and
+    # float64, and a flipped unit is a real difference, not a rounding error
+    (MLPConfig(39, 256, 8, 4, skip=5), 33, np.dtype(np.float64)),
+    (MLPConfig(7, 33, 3, 5, skip=2, output_activation="sigmoid"), 41, np.dtype(np.float64)),
+    (MLPConfig(7, 33, 3, 5, skip=2, output_activation="sigmoid"), 41, np.dtype(np.float32)),
+    (MLPConfig(3, 16, 1, 1, skip=None, hidden_activation="sigmoid"), 1, np.dtype(np.float64)),
+    (MLPConfig(3, 16, 1, 1, skip=None, hidden_activation="sigmoid"), 1, np.dtype(np.float32)),
 ])
-def test_mlp_matches_torch(rt, dtype, rng, config, n):
-    if dtype == np.float32 and config.width * config.depth * n > 3e4:
-        pytest.skip("float32 relu masks may flip at this many units: float64 only")
+def test_mlp_matches_torch(rt, rng, config, n, dtype):
     mlp = MLP(rt, dtype, config, seed=3)
     x = rng.normal(size=(n, config.n_in)).astype(dtype)
     dy = rng.normal(size=(n, config.n_out)).astype(dtype)
