@@ -6,6 +6,10 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${CLNERF_VENV:-$root/.venv}"
 extras="$1"
+case "$extras" in
+    "" | test) ;;
+    *) echo "tools/venv.sh: unknown extras '$extras' (expected \"\" or test)" >&2; exit 2 ;;
+esac
 if [ ! -x "$venv/bin/python" ]; then
     python3 -m venv "$venv"
 fi
