@@ -139,6 +139,15 @@ class Renderer:
                 return samples, min(self._capacity, max(BLOCK, -(-total // BLOCK) * BLOCK))
             self._sample_buffers(min(2 * self._capacity, most))
 
+    def stage_outputs(self) -> list:
+        """(name, buffer) of what the last forward made, in the order it made
+        them: sample positions, field density and colour, rendered colour."""
+        n = self.n_evaluated
+        sigma, rgb = self._saved[:2]
+        return [("sample positions (sampling)", self._points[0][:n_blocks(n)]),
+                ("field density sigma", sigma), ("field colour rgb", rgb),
+                ("rendered colour (compositing)", self._outputs[0])]
+
     def backward(self, dcolor):
         """Field parameter gradients from dcolor real [R, 3] of the last forward."""
         n = self.n_evaluated

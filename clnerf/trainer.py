@@ -144,12 +144,7 @@ class Trainer:
         """
         params = self.field.parameters()
         checks = [(f"parameter {k} (before the step)", p) for k, (p, _) in enumerate(params)]
-        renderer = self.renderer
-        sigma, rgb = renderer._saved[:2]
-        checks += [("sample positions (sampling)", renderer._points[0]),
-                   ("field density sigma", sigma), ("field colour rgb", rgb),
-                   ("rendered colour (compositing)", renderer._outputs[0]),
-                   ("loss", self._loss)]
+        checks += self.renderer.stage_outputs() + [("loss", self._loss)]
         checks += [(f"gradient of parameter {k} (backward)", g) for k, (_, g) in enumerate(params)]
         for name, buffer in checks:
             values = buffer.get()
