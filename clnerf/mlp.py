@@ -19,11 +19,19 @@ for all three products), computes the chunk's dx and dx_skip and writes its
 partial sums of dW and db; a second kernel adds the chunks, so the reduction
 over the samples needs no atomics. An :class:`MLP` chains dense layers built from
 an :class:`MLPConfig` and owns their parameters, gradients and activations.
+
+A small network (no skip, at most FUSED_MAX_LAYERS layers, every width at
+most FUSED_MAX_WIDTH) runs fused: one forward kernel carries a sample block
+through every layer in private memory, one backward kernel stages a chunk of
+blocks once and runs the whole chain ``dz_{l-1} = (dz_l W_l) * act'(y_{l-1})``
+with every layer's partial ``dW_l``, ``db_l`` in local memory. The per-layer
+path runs the others (and any network when asked to).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -52,9 +60,39 @@ SUM_LOCAL = 16
 STAGE_BYTES = 1 << 20
 MAX_CHUNK_BLOCKS = 64
 
+# Fused networks (kernels/mlp.cl, N_LAYERS builds): MAX_LAYERS there.
+FUSED_MAX_LAYERS = 4
+FUSED_MAX_WIDTH = 128
+FUSED_FORWARD_LOCAL = 16
+FUSED_MAX_CHUNK_BLOCKS = 32
+
 
 def _ceil_div(a: int, b: int) -> int:
     return -(-a // b)
+
+
+def partial_rows(rt, dtype, chunks: int, size: int):
+    """Scratch real [chunks, size rounded up to 16] for per-chunk partial sums."""
+    return rt.empty((chunks, _ceil_div(size, BLOCK) * BLOCK), dtype)
+
+
+def sum_chunks(rt, kernel, partial, chunks: int, total):
+    """total = sum of the first ``chunks`` rows of partial (zero if none),
+    with ``kernel`` a dense_sum_partials of kernels/mlp.cl."""
+    rt.launch(kernel, _ceil_div(total.size, BLOCK), SUM_LOCAL,
+              # partial: real16 [chunks][stride / 16]; total: real [size]
+              partial, partial.shape[1] // BLOCK, chunks, total, total.size)
+
+
+def stage_vectors(rt, dtype, rows: int, what: str) -> int:
+    """real16s of local memory for staging backward chunks (STAGE_VECTORS),
+    with ``rows`` real16s staged per sample block."""
+    stage_bytes = min(STAGE_BYTES, rt.device.local_mem_size)
+    vector_bytes = BLOCK * dtype.itemsize
+    if stage_bytes < rows * vector_bytes:
+        raise ValueError(f"the backward of {what} needs {rows * vector_bytes} bytes of "
+                         f"local memory; {rt.device.name} has {stage_bytes}")
+    return stage_bytes // vector_bytes
 
 
 class DenseGrads(NamedTuple):
@@ -93,10 +131,20 @@ class DenseLayer(Stage):
         self.n_in, self.n_out, self.n_skip = n_in, n_out, n_skip
         self.activation = activation
         self.defines["STAGE_VECTORS"] = self._stage_vectors()
-        self._forward_kernel = self.kernel("dense_forward")
-        self._backward_kernel = self.kernel("dense_backward")
-        self._sum_kernel = self.kernel("dense_sum_partials")
         self._partial_w = self._partial_b = None  # reduction scratch, grown on demand
+
+    # Kernels are built on first use: the layers of a fused MLP never build theirs.
+    @functools.cached_property
+    def _forward_kernel(self):
+        return self.kernel("dense_forward")
+
+    @functools.cached_property
+    def _backward_kernel(self):
+        return self.kernel("dense_backward")
+
+    @functools.cached_property
+    def _sum_kernel(self):
+        return self.kernel("dense_sum_partials")
 
     @property
     def weight_shape(self) -> tuple[int, int]:
@@ -185,7 +233,7 @@ class DenseLayer(Stage):
         dbias = output(self.rt, out.dbias, (self.n_out,), self.dtype, "dbias")
         chunk_blocks = self.chunk_blocks()
         chunks = _ceil_div(nb, chunk_blocks)
-        partial_w, partial_b = self._partials(chunks)
+        partial_w, partial_b = self.partials(chunks)
         if chunks:
             self.rt.launch(self._backward_kernel, (BACKWARD_LOCAL, chunks),
                            (BACKWARD_LOCAL, 1),  # one work-group per chunk
@@ -201,8 +249,8 @@ class DenseLayer(Stage):
                            int(accumulate_dx),
                            # partial_w: real [chunks][w_stride]; partial_b: real [chunks][b_stride]
                            partial_w, partial_w.shape[1], partial_b, partial_b.shape[1])
-        self._sum_chunks(partial_w, chunks, dweight)
-        self._sum_chunks(partial_b, chunks, dbias)
+        self.sum_chunks(partial_w, chunks, dweight)
+        self.sum_chunks(partial_b, chunks, dbias)
         return DenseGrads(dx, dweight, dbias, dx_skip)
 
     def _input_grad_buffer(self, out, features: int, n: int, name: str):
@@ -210,14 +258,8 @@ class DenseLayer(Stage):
 
     def _stage_vectors(self) -> int:
         """real16s of local memory staging one chunk (STAGE_VECTORS)."""
-        stage_bytes = min(STAGE_BYTES, self.rt.device.local_mem_size)
-        vector_bytes = BLOCK * self.dtype.itemsize
-        if stage_bytes < self._staged_rows() * vector_bytes:
-            raise ValueError(
-                f"the backward of a {self.n_in}+{self.n_skip}->{self.n_out} layer "
-                f"needs {self._staged_rows() * vector_bytes} bytes of local memory; "
-                f"{self.rt.device.name} has {stage_bytes}")
-        return stage_bytes // vector_bytes
+        return stage_vectors(self.rt, self.dtype, self._staged_rows(),
+                             f"a {self.n_in}+{self.n_skip}->{self.n_out} layer")
 
     def _staged_rows(self) -> int:
         """Staged real16s per sample block: dz, x, x_skip and the constant 1."""
@@ -227,21 +269,18 @@ class DenseLayer(Stage):
         """Sample blocks per chunk of the backward."""
         return min(MAX_CHUNK_BLOCKS, self.defines["STAGE_VECTORS"] // self._staged_rows())
 
-    def _partials(self, chunks: int):
+    def partials(self, chunks: int):
         """Scratch real [chunks, P rounded up to 16] for the weight (P = O I) and
         bias (P = O) partial sums, reused while large enough."""
         if self._partial_w is None or self._partial_w.shape[0] < chunks:
-            def rows(size):
-                return self.rt.empty((chunks, _ceil_div(size, BLOCK) * BLOCK), self.dtype)
-            self._partial_w = rows(self.n_out * (self.n_in + self.n_skip))
-            self._partial_b = rows(self.n_out)
+            self._partial_w = partial_rows(self.rt, self.dtype, chunks,
+                                           self.n_out * (self.n_in + self.n_skip))
+            self._partial_b = partial_rows(self.rt, self.dtype, chunks, self.n_out)
         return self._partial_w, self._partial_b
 
-    def _sum_chunks(self, partial, chunks: int, total):
+    def sum_chunks(self, partial, chunks: int, total):
         """total = sum of the first ``chunks`` rows of partial (zero if none)."""
-        self.rt.launch(self._sum_kernel, _ceil_div(total.size, BLOCK), SUM_LOCAL,
-                       # partial: real16 [chunks][stride / 16]; total: real [size]
-                       partial, partial.shape[1] // BLOCK, chunks, total, total.size)
+        sum_chunks(self.rt, self._sum_kernel, partial, chunks, total)
 
 
 # ---------------------------------------------------------------------------
@@ -271,6 +310,51 @@ class MLPConfig:
                  self.width if layer < self.depth else self.n_out)
                 for layer in range(self.depth + 1)]
 
+    def fusable(self) -> bool:
+        """Whether the fused kernels can run this network: no skip layer, at
+        most FUSED_MAX_LAYERS layers, no width above FUSED_MAX_WIDTH."""
+        sizes = self.layer_sizes()
+        return (self.skip is None and len(sizes) <= FUSED_MAX_LAYERS
+                and max(max(i + s, o) for i, s, o in sizes) <= FUSED_MAX_WIDTH)
+
+
+class FusedMLPKernels(Stage):
+    """The fused forward and backward of one network shape (kernels/mlp.cl
+    built with N_LAYERS): layer sizes and activations are compile-time.
+
+    Args:
+        rt, dtype: as DenseLayer; config: a fusable MLPConfig.
+        source: replacement text of kernels/mlp.cl (mutation tests).
+    """
+
+    kernel_file = "mlp.cl"
+
+    def __init__(self, rt, dtype, config: MLPConfig, source=None):
+        if not config.fusable():
+            raise ValueError(f"{config} cannot run fused: it needs no skip layer, at most "
+                             f"{FUSED_MAX_LAYERS} layers and widths <= {FUSED_MAX_WIDTH}")
+        sizes = config.layer_sizes()
+        activations = [config.hidden_activation] * config.depth + [config.output_activation]
+        pad = [0] * (FUSED_MAX_LAYERS - len(sizes))
+
+        def listed(values):
+            return ",".join(str(v) for v in list(values) + pad)
+
+        super().__init__(rt, dtype, source, N_LAYERS=len(sizes), N_INPUT=config.n_in,
+                         LAYER_IN=listed(i + s for i, s, _ in sizes),
+                         LAYER_OUT=listed(o for _, _, o in sizes),
+                         LAYER_ACT=listed(ACTIVATIONS[a] for a in activations),
+                         MAX_WIDTH=max(max(i + s, o) for i, s, o in sizes),
+                         **REGISTER_BLOCKS)
+        # staged real16s per sample block: each layer's input, a ones row, its dz
+        rows = sum(i + s + 1 + o for i, s, o in sizes)
+        self.defines["STAGE_VECTORS"] = stage_vectors(self.rt, self.dtype, rows,
+                                                      f"the fused MLP {config}")
+        self.chunk_blocks = min(FUSED_MAX_CHUNK_BLOCKS, self.defines["STAGE_VECTORS"] // rows)
+        self.forward = self.kernel("mlp_forward")
+        self.backward = self.kernel("mlp_backward")
+        self.sum_partials = self.kernel("dense_sum_partials")
+
 
 class MLP:
     """Dense layers with their parameters, gradients and activations on the device.
@@ -284,9 +368,14 @@ class MLP:
     Args:
         rt: the runtime; dtype: float32 or float64; config: an MLPConfig.
         seed: seed of the parameter initialisation.
+        fused: run the fused kernels (default: when config.fusable()) or the
+            per-layer ones.
+        source: replacement text of kernels/mlp.cl for the fused kernels
+            (mutation tests).
     """
 
-    def __init__(self, rt, dtype, config: MLPConfig, seed: int = 0):
+    def __init__(self, rt, dtype, config: MLPConfig, seed: int = 0, fused: bool | None = None,
+                 source=None):
         self.config = config
         self.layers = [
             DenseLayer(rt, dtype, n_in, n_out,
@@ -304,6 +393,8 @@ class MLP:
         self.bias_grads = [self.rt.empty(b.shape, self.dtype) for b in self.biases]
         self._capacity = 0  # sample blocks the activation buffers hold
         self._x = self._extra = None  # the inputs of the last forward
+        fused = config.fusable() if fused is None else fused
+        self.fused = FusedMLPKernels(self.rt, self.dtype, config, source) if fused else None
 
     def _uniform(self, rng, bound: float, shape):
         return self.rt.to_device(rng.uniform(-bound, bound, shape).astype(self.dtype))
@@ -348,11 +439,31 @@ class MLP:
             raise ValueError(f"MLP: config.n_extra is {self.config.n_extra}, so the extra "
                              f"input must be {'given' if self.config.n_extra else 'None'}")
         self._x, self._extra = x, extra
+        if self.fused:
+            return self._fused_forward(x, extra, n)
         h = x
         for index, (layer, w, b, y) in enumerate(zip(self.layers, self.weights, self.biases,
                                                      self._outputs)):
             h = layer.forward(h, w, b, n, x_skip=self._skip_input(index), out=y[:nb])
         return h
+
+    def _padded(self, buffers):
+        """buffers padded to FUSED_MAX_LAYERS with the first (unused by the kernel)."""
+        return list(buffers) + [buffers[0]] * (FUSED_MAX_LAYERS - len(buffers))
+
+    def _fused_forward(self, x, extra, n: int):
+        nb = n_blocks(n)
+        params = [a for pair in zip(self._padded(self.weights), self._padded(self.biases))
+                  for a in pair]
+        self.rt.launch(self.fused.forward,
+                       _ceil_div(nb, REGISTER_BLOCKS["FWD_BLOCKS"]), FUSED_FORWARD_LOCAL,
+                       # x: real16 [NB][n_in]; extra: real16 [NB][n_extra]
+                       x, x if extra is None else extra,
+                       # w_l: real [n_out_l][n_in_l]; b_l: real [n_out_l], layers 0..3
+                       *params,
+                       # y_l: real16 [NB][n_out_l], layers 0..3
+                       *self._padded(self._outputs), n)
+        return self._outputs[-1][:nb]
 
     def _skip_input(self, index: int):
         """The second input of layer ``index``: the extra input for layer 0,
@@ -374,6 +485,9 @@ class MLP:
         nb = n_blocks(n)
         x = self._x
         input_grad = self._input_grad[:nb] if need_dx else None
+        if self.fused:
+            self._fused_backward(dy, input_grad, n)
+            return input_grad
         grad = dy
         for index in reversed(range(len(self.layers))):
             layer, first = self.layers[index], index == 0
@@ -389,3 +503,30 @@ class MLP:
                                self.weight_grads[index], self.bias_grads[index], input_grad))
             grad = g.dx
         return input_grad
+
+    def _fused_backward(self, dy, input_grad, n: int):
+        chunk_blocks = self.fused.chunk_blocks
+        chunks = _ceil_div(n_blocks(n), chunk_blocks)
+        partials = [layer.partials(chunks) for layer in self.layers]
+        partial_args = []
+        for partial_w, partial_b in self._padded(partials):
+            partial_args += [partial_w, partial_w.shape[1], partial_b, partial_b.shape[1]]
+        if chunks:
+            self.rt.launch(self.fused.backward, (BACKWARD_LOCAL, chunks),
+                           (BACKWARD_LOCAL, 1),  # one work-group per chunk
+                           # dy: real16 [NB][n_out]
+                           dy,
+                           # x: real16 [NB][n_in]; extra: real16 [NB][n_extra]
+                           self._x, self._x if self._extra is None else self._extra,
+                           # w_l: real [n_out_l][n_in_l], layers 0..3
+                           *self._padded(self.weights),
+                           # y_l: real16 [NB][n_out_l], layers 0..3
+                           *self._padded(self._outputs),
+                           # dx: real16 [NB][n_in]
+                           dy if input_grad is None else input_grad, int(input_grad is not None),
+                           n, chunk_blocks,
+                           # pw_l: real [chunks][stride], pb_l: real [chunks][stride], layers 0..3
+                           *partial_args)
+        for (partial_w, partial_b), dw, db in zip(partials, self.weight_grads, self.bias_grads):
+            sum_chunks(self.rt, self.fused.sum_partials, partial_w, chunks, dw)
+            sum_chunks(self.rt, self.fused.sum_partials, partial_b, chunks, db)

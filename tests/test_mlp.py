@@ -19,6 +19,8 @@ relu mask between the kernel and the float64 reference, and finite
 differences in gradcheck never straddle the kink.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -270,10 +272,11 @@ MUTATIONS = {
     "forward_bias": ("acc[b][r] = (real16)(bias[o]);", "acc[b][r] = (real16)(0);"),
     # dx: wrong weight column, missing first output's term
     "dx_index": ("const real wv = wrow[cols[r]];", "const real wv = wrow[cols[0]];"),
-    "dx_term": ("for (int o = 0; o < O; ++o) {", "for (int o = 1; o < O; ++o) {"),
-    # dW: wrong staged input row, missing first block of each chunk
-    "dw_index": ("x_s[(I1 + i) * chunk_blocks + c] = x2[nb * I2 + i];",
-                 "x_s[(I1 + i) * chunk_blocks + c] = x2[nb * I2];"),
+    "dx_term": ("dz[b] = dz_s[o * chunk_blocks + c[b]];",
+                "dz[b] = o ? dz_s[o * chunk_blocks + c[b]] : (real16)(0);"),
+    # dW: wrong staged input feature, missing first block of each chunk
+    "dw_index": ("s[f * chunk_blocks + c] = a[(nb_begin + c) * F + f];",
+                 "s[f * chunk_blocks + c] = a[(nb_begin + c) * F];"),
     "dw_term": ("for (int c = 0; c < count; ++c) {", "for (int c = 1; c < count; ++c) {"),
     # chunk sum: missing first chunk
     "sum_term": ("for (int c = 0; c < chunks; ++c)", "for (int c = 1; c < chunks; ++c)"),
@@ -397,3 +400,122 @@ def test_mlp_reuses_buffers(rt, rng):
 def test_mlp_config_is_checked(rt, bad):
     with pytest.raises(ValueError):
         MLP(rt, np.float64, MLPConfig(**{**dict(n_in=3, width=4, depth=2, n_out=1), **bad}))
+
+
+# -- the fused MLP ----------------------------------------------------------------------
+
+# Fusable shapes: the ngp density and colour networks, the widest and deepest
+# network the fused kernels take, narrow ones; sample counts of one partial
+# block, of several backward chunks (FUSED_MAX_CHUNK_BLOCKS blocks each) and
+# with a partial last chunk.
+FUSED_CASES = [
+    (MLPConfig(32, 64, 1, 16), 1100),
+    (MLPConfig(16, 64, 2, 3, n_extra=16, output_activation="sigmoid"), 777),
+    (MLPConfig(8, 128, 3, 128, output_activation="sigmoid"), 530),
+    (MLPConfig(3, 16, 1, 1), 1),
+    (MLPConfig(5, 7, 2, 2, n_extra=3), 45),
+]
+
+
+def fused_case_data(rng, config, n, dtype):
+    x = rng.normal(size=(n, config.n_in)).astype(dtype)
+    extra = rng.normal(size=(n, config.n_extra)).astype(dtype) if config.n_extra else None
+    dy = rng.normal(size=(n, config.n_out)).astype(dtype)
+    return x, extra, dy
+
+
+def check_mlp_against_torch(rt, mlp, x, extra, dy, tol):
+    config, n = mlp.config, len(x)
+    blocked_extra = None if extra is None else rt.to_device(to_blocked(extra))
+    y = mlp.forward(rt.to_device(to_blocked(x)), n, extra=blocked_extra)
+    dx = mlp.backward(rt.to_device(to_blocked(dy)), n, need_dx=True)
+    x_t = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+    extra_t = None if extra is None else torch.tensor(extra, dtype=torch.float64)
+    activations = [config.hidden_activation] * config.depth + [config.output_activation]
+    y_t, params = torch_mlp(mlp, x_t, activations, extra_t)
+    grads = torch.autograd.grad(y_t, [x_t] + params, torch.tensor(dy, dtype=torch.float64))
+    assert_mlp_matches(mlp, y, dx, n, [y_t.detach()] + list(grads), tol)
+    return y, dx
+
+
+@pytest.mark.parametrize("config,n", FUSED_CASES)
+@pytest.mark.parametrize("fused", [True, False])
+def test_fusable_mlp_matches_torch(rt, rng, config, n, fused):
+    """Both paths of a fusable network, float64, relu hidden layers."""
+    mlp = MLP(rt, np.float64, config, seed=7, fused=fused)
+    assert (mlp.fused is not None) == fused
+    y, dx = check_mlp_against_torch(rt, mlp, *fused_case_data(rng, config, n, np.float64),
+                                    F64_TOL)
+    for blocked in (y.get(), dx.get()):  # padded lanes stay zero
+        assert np.all(blocked[-1, :, (n - 1) % 16 + 1:] == 0)
+
+
+@pytest.mark.parametrize("config,n", FUSED_CASES)
+def test_fused_mlp_float32_matches_torch(rt, rng, config, n):
+    """float32 with sigmoid hidden layers: a relu mask can flip between float32
+    and float64 when a pre-activation lies within rounding of 0, a real
+    difference that is not an error; sigmoid is smooth."""
+    config = dataclasses.replace(config, hidden_activation="sigmoid")
+    mlp = MLP(rt, np.float32, config, seed=7)
+    assert mlp.fused is not None
+    # as test_mlp_matches_torch: ~4 (sqrt(width) + 4) eps32 per layer, normwise
+    check_mlp_against_torch(rt, mlp, *fused_case_data(rng, config, n, np.float32), 1e-4)
+
+
+def test_fused_mlp_without_input_grad(rt, rng):
+    config, n = FUSED_CASES[1]
+    fused, layered = (MLP(rt, np.float64, config, seed=2, fused=f) for f in (True, False))
+    x, extra, dy = (rt.to_device(to_blocked(a)) for a in fused_case_data(rng, config, n,
+                                                                          np.float64))
+    for mlp in (fused, layered):
+        mlp.forward(x, n, extra=extra)
+        assert mlp.backward(dy, n, need_dx=False) is None
+    for a, b in zip(fused.weight_grads + fused.bias_grads,
+                    layered.weight_grads + layered.bias_grads):
+        np.testing.assert_allclose(a.get(), b.get(), rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("config,fusable", [
+    (MLPConfig(32, 64, 1, 16), True),
+    (MLPConfig(32, 128, 3, 3), True),
+    (MLPConfig(32, 64, 4, 3), False),  # 5 layers
+    (MLPConfig(32, 129, 1, 3), False),  # too wide
+    (MLPConfig(100, 16, 1, 3, n_extra=29), False),  # first layer reads 129 features
+    (MLPConfig(32, 64, 2, 3, skip=1), False),
+])
+def test_which_networks_fuse(rt, config, fusable):
+    assert config.fusable() == fusable
+    assert (MLP(rt, np.float32, config).fused is not None) == fusable
+    if not fusable:
+        with pytest.raises(ValueError, match="cannot run fused"):
+            MLP(rt, np.float32, config, fused=True)
+
+
+FUSED_MUTATIONS = {
+    # forward: wrong weight column, missing bias, no hidden activation
+    "forward_index": ("const real wv = row[r][i];", "const real wv = row[r][I - 1 - i];"),
+    "forward_bias": ("acc[b][r] = (real16)(bias_l[o]);", "acc[b][r] = (real16)(0);"),
+    "forward_activation": ("zero_padding(activate(acc[b][r], act), nb0 + b, n)",
+                           "zero_padding(acc[b][r], nb0 + b, n)"),
+    # forward: extra input one feature off
+    "forward_extra": ("h[0][b][N_INPUT + i] = extra[nb * n_extra + i];",
+                      "h[0][b][N_INPUT + i] = extra[nb * n_extra];"),
+    # backward: output activation's derivative, a hidden one, staged extra input
+    "output_grad": ("layer_act[last], nb_begin", "ACT_NONE, nb_begin"),
+    "hidden_grad": ("activation_grad(acc[b][r], in_s[s], layer_act[l - 1])", "acc[b][r]"),
+    "staged_extra": ("in_s + N_INPUT * chunk_blocks);", "in_s + (N_INPUT - 1) * chunk_blocks);"),
+    # backward: the layer below's dz written one row off
+    "dz_below": ("in_s - layer_out[l - 1] * chunk_blocks;",
+                 "in_s - (layer_out[l - 1] + 1) * chunk_blocks;"),
+}
+
+
+@pytest.mark.parametrize("mutation", sorted(FUSED_MUTATIONS))
+def test_broken_fused_kernel_is_caught(rt, rng, mutation):
+    config = MLPConfig(5, 12, 2, 4, n_extra=3, output_activation="sigmoid")
+    n = 600  # two backward chunks
+    x, extra, dy = fused_case_data(rng, config, n, np.float64)
+    mlp = MLP(rt, np.float64, config, seed=1,
+              source=mutated_source("mlp.cl", *FUSED_MUTATIONS[mutation]))
+    with pytest.raises(AssertionError):
+        check_mlp_against_torch(rt, mlp, x, extra, dy, 1e-3)
