@@ -7,15 +7,20 @@ bias-corrected; ``weight_decay`` is the L2 penalty added to the gradient)::
     m = beta1 m + (1 - beta1) g
     v = beta2 v + (1 - beta2) g^2
     param -= lr * (m / (1 - beta1^t)) / (sqrt(v / (1 - beta2^t)) + eps)
+           = step_size m / (sqrt(v) + eps_hat)
 
-The learning rate and the step count ``t`` are kernel arguments (``1 - beta``
-and the bias corrections are computed on the host in double precision), so a
-schedule changes them every step without a rebuild. Each parameter buffer is
-one launch.
+with ``step_size = lr sqrt(bias2) / bias1`` and ``eps_hat = eps sqrt(bias2)``
+(``bias1 = 1 - beta1^t``, ``bias2 = 1 - beta2^t``; :func:`step_scalars`). The
+learning rate and the step count ``t`` enter only through these two kernel
+arguments, computed on the host in double precision, so a schedule changes
+them every step without a rebuild. Each parameter buffer is one launch of
+``ceil(n / (16 ITEM_BLOCKS))`` work-items, each updating ITEM_BLOCKS real16
+blocks (kernels/adam.cl).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +28,21 @@ import numpy as np
 from .runtime import real_name
 from .stage import Stage
 
-LOCAL_SIZE = 64
+BLOCK = 16  # elements per real16, kernels/common.h
+ITEM_BLOCKS = 16  # real16 blocks updated by one work-item (4 to 64 timed the same)
+# Work-groups of one: each work-item loops over its own blocks, so PoCL has
+# nothing to vectorize across work-items (groups of 16 or 64 timed the same),
+# and a small buffer's one work-item does not bring idle ones along.
+LOCAL_SIZE = 1
+
+
+def step_scalars(lr: float, t: int, betas: tuple[float, float], eps: float) -> tuple[float, float]:
+    """``(step_size, eps_hat)`` of step ``t`` (1-based) at learning rate ``lr``:
+    ``lr sqrt(bias2) / bias1`` and ``eps sqrt(bias2)``, with the bias
+    corrections ``bias1 = 1 - beta1^t`` and ``bias2 = 1 - beta2^t``."""
+    beta1, beta2 = betas
+    root2 = math.sqrt(1.0 - beta2 ** t)
+    return lr * root2 / (1.0 - beta1 ** t), eps * root2
 
 
 class Adam(Stage):
@@ -48,14 +67,14 @@ class Adam(Stage):
         self.params = [tuple(pair) for pair in params]
         if not self.params:
             raise ValueError("Adam needs at least one (param, grad) pair")
-        super().__init__(rt, real_name(self.params[0][0].dtype), source)
+        super().__init__(rt, real_name(self.params[0][0].dtype), source, ITEM_BLOCKS=ITEM_BLOCKS)
         for k, (param, grad) in enumerate(self.params):
             self.check_dtype(**{f"param {k}": param, f"grad {k}": grad})
             if param.size != grad.size:
                 raise ValueError(f"param {k} has {param.size} elements but its grad has {grad.size}")
-        self.beta1, self.beta2 = betas
+        self.betas, self.eps = tuple(betas), eps
         real = self.dtype.type
-        self._constants = (real(1.0 - self.beta1), real(1.0 - self.beta2), real(eps),
+        self._constants = (real(1.0 - self.betas[0]), real(1.0 - self.betas[1]),
                            real(weight_decay))
         self.m = [self.rt.zeros(param.shape, self.dtype) for param, _ in self.params]
         self.v = [self.rt.zeros(param.shape, self.dtype) for param, _ in self.params]
@@ -72,12 +91,12 @@ class Adam(Stage):
         guard = self._finite if guard is None else guard
         self.step_count += 1
         real = self.dtype.type
-        bias1 = 1.0 - self.beta1 ** self.step_count
-        bias2 = 1.0 - self.beta2 ** self.step_count
-        per_step = (real(lr), real(bias1), real(bias2))
+        per_step = tuple(real(x) for x in step_scalars(lr, self.step_count, self.betas, self.eps))
         for (param, grad), m, v in zip(self.params, self.m, self.v):
-            # param, grad, m, v: real [n] (flat views of one parameter tensor)
-            self.rt.launch(self._step, param.size, LOCAL_SIZE, param.size, guard,
+            # param, grad, m, v: real [n] (flat views of one parameter tensor);
+            # one work-item per ITEM_BLOCKS blocks of 16 elements, the last partial
+            items = -(-param.size // (BLOCK * ITEM_BLOCKS))
+            self.rt.launch(self._step, items, LOCAL_SIZE, param.size, guard,
                            param, grad, m, v, *self._constants, *per_step)
 
     def state_dict(self) -> dict:

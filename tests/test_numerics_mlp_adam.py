@@ -281,8 +281,8 @@ def test_adam_huge_gradient_without_the_clamp_gives_nan(rt, rng):
     """The clamp is what keeps a 1e30 float32 gradient from making v = inf
     and then inf - inf = NaN in the parameter."""
     unclamped = mutated_source(
-        "adam.cl", "const real g = fabs(g_raw) > GRAD_MAX ? copysign((real)GRAD_MAX, g_raw) : g_raw;",
-        "const real g = g_raw;")
+        "adam.cl", "const real16 g = g_raw > limit ? limit : g_raw < -limit ? -limit : g_raw;",
+        "const real16 g = g_raw;")
     grads = [[np.full(8, 1e30)], [np.ones(8)]]
     got, _, _ = adam_run(np.float32, [np.zeros(8)], grads, source=unclamped, rt=rt)
     assert np.isnan(got[0]).all()
