@@ -383,12 +383,9 @@ class MLP:
                        else config.output_activation, n_skip)
             for layer, (n_in, n_skip, n_out) in enumerate(config.layer_sizes())]
         self.rt, self.dtype = self.layers[0].rt, self.layers[0].dtype
-        rng = np.random.default_rng(seed)
-        self.weights, self.biases = [], []
-        for layer in self.layers:
-            bound = 1.0 / np.sqrt(layer.n_in + layer.n_skip)
-            self.weights.append(self._uniform(rng, bound, layer.weight_shape))
-            self.biases.append(self._uniform(rng, bound, (layer.n_out,)))
+        initial = [self.rt.to_device(a.astype(self.dtype))
+                   for a in self.initial_parameters(config, seed)]
+        self.weights, self.biases = initial[::2], initial[1::2]
         self.weight_grads = [self.rt.empty(w.shape, self.dtype) for w in self.weights]
         self.bias_grads = [self.rt.empty(b.shape, self.dtype) for b in self.biases]
         self._capacity = 0  # sample blocks the activation buffers hold
@@ -396,8 +393,17 @@ class MLP:
         fused = config.fusable() if fused is None else fused
         self.fused = FusedMLPKernels(self.rt, self.dtype, config, source) if fused else None
 
-    def _uniform(self, rng, bound: float, shape):
-        return self.rt.to_device(rng.uniform(-bound, bound, shape).astype(self.dtype))
+    @staticmethod
+    def initial_parameters(config: MLPConfig, seed: int) -> list[np.ndarray]:
+        """The float64 draws a new MLP starts from: [W_0, b_0, W_1, b_1, ...],
+        each U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+        rng = np.random.default_rng(seed)
+        parameters = []
+        for n_in, n_skip, n_out in config.layer_sizes():
+            bound = 1.0 / np.sqrt(n_in + n_skip)
+            parameters += [rng.uniform(-bound, bound, (n_out, n_in + n_skip)),
+                           rng.uniform(-bound, bound, n_out)]
+        return parameters
 
     def parameters(self) -> list[tuple[object, object]]:
         """(parameter, gradient) buffer pairs: the weight and bias of each layer."""

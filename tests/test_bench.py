@@ -24,7 +24,8 @@ from clnerf.models.tiny import TinyConfig, TinyField
 ROOT = Path(__file__).resolve().parent.parent
 STAGES = {("rays", "forward"), ("sampling", "forward"), ("encoding_frequency", "forward"),
           ("encoding_frequency", "backward"), ("mlp64", "forward"), ("mlp64", "backward"),
-          ("mlp256", "forward"), ("mlp256", "backward"), ("field_head", "forward"),
+          ("mlp256", "forward"), ("mlp256", "backward"),
+          ("fused_mlp64", "forward"), ("fused_mlp64", "backward"), ("field_head", "forward"),
           ("field_head", "backward"), ("composite", "forward"), ("composite", "backward"),
           ("loss", "forward+backward"), ("adam", "step")}
 OPTIONAL_STAGES = {"encoding_hash": {("encoding_hash", "forward"), ("encoding_hash", "backward")},
@@ -201,7 +202,7 @@ def test_every_stage_is_timed_and_checked(quick):
         assert finite_positive(k["median_s"]) and finite_positive(k["min_s"]), name
         assert k["min_s"] <= k["median_s"], name
         assert finite_positive(k.get("gflops", k.get("gbps"))), name
-        assert ("gflops" in k) == k["stage"].startswith("mlp"), name
+        assert ("gflops" in k) == ("mlp" in k["stage"]), name
         assert finite_positive(k["fraction_of_peak"]), name
         assert finite_positive(k["torch_median_s"]) and finite_positive(k["torch_ratio"]), name
         assert math.isclose(k["torch_ratio"], k["torch_median_s"] / k["median_s"]), name

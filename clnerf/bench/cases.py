@@ -37,7 +37,7 @@ from ..data.cameras import focal_from_angle, look_at
 from ..encoding_frequency import FrequencyEncoding
 from ..field_head import FieldHead
 from ..loss import ColourLoss
-from ..mlp import DenseGrads, DenseLayer, MLPConfig
+from ..mlp import MLP, DenseGrads, DenseLayer, MLPConfig
 from ..rays import Rays
 from ..sampling import PackedSamples, Sampler
 
@@ -399,6 +399,67 @@ def mlp_cases(n: int, width: int, rng) -> list[Case]:
             for direction in ("forward", "backward")]
 
 
+FUSED_DEPTH = 2  # hidden layers of the fused networks benchmarked (3 layers in all)
+
+
+def fused_mlp_cases(n: int, width: int, rng) -> list[Case]:
+    """A fused network of FUSED_DEPTH + 1 width x width layers over n samples,
+    forward and backward (the input gradient and every parameter gradient).
+    Hidden activations are relu, as in model ngp. Past the first layer the
+    inputs cannot be kept off the kink, so float32 and float64 may take
+    different branches at a few units; each such unit changes one sample's
+    term of the sums by about its rounding, far below the normwise errors
+    measured (~4e-7 at 32k samples, widths 16 to 128)."""
+    config = MLPConfig(width, width, FUSED_DEPTH, width, hidden_activation="relu")
+    x = rng.uniform(-1, 1, (n, width))
+    dy = rng.standard_normal((n, width))
+    size = f"{n} samples, {FUSED_DEPTH + 1} fused {width}->{width} layers, relu"
+    layer_flops = 2.0 * n * width * width * (FUSED_DEPTH + 1)
+    flops = {"forward": layer_flops, "backward": 2 * layer_flops}
+    seed = int(rng.integers(1 << 31))
+
+    def opencl(direction):
+        def build(rt, dtype):
+            mlp = MLP(rt, dtype, config, seed=seed, fused=True)
+            xb = rt.to_device(to_blocked(x.astype(dtype)))  # real [NB, W, 16]
+            y = mlp.forward(xb, n)  # real [NB, W, 16]
+            if direction == "forward":
+                return Prepared(lambda: mlp.forward(xb, n), lambda: [host_blocked(y, n)],
+                                flops[direction])
+            dyb = rt.to_device(to_blocked(dy.astype(dtype)))
+            dx = mlp.backward(dyb, n, need_dx=True)  # real [NB, W, 16], reused by every call
+            grads = mlp.weight_grads + mlp.bias_grads
+            return Prepared(lambda: mlp.backward(dyb, n, need_dx=True),
+                            lambda: [host_blocked(dx, n)] + [g.get() for g in grads],
+                            flops[direction])
+        return build
+
+    def torch_(direction):
+        def build(tensor):
+            import torch
+
+            init = MLP.initial_parameters(config, seed)
+            xt = tensor(x, requires_grad=True)
+            params = [tensor(a, requires_grad=True) for a in init]
+
+            def network():
+                h = xt
+                for layer in range(FUSED_DEPTH + 1):
+                    h = torch.nn.functional.linear(h, params[2 * layer], params[2 * layer + 1])
+                    h = torch.relu(h) if layer < FUSED_DEPTH else h
+                return h
+
+            if direction == "forward":
+                return lambda: [network()]
+            weights, biases = params[::2], params[1::2]
+            return gradients_of(network(), [xt] + weights + biases, tensor(dy))
+        return build
+
+    return [Case(f"fused_mlp{width}", direction, size, "gflops", opencl(direction),
+                 torch_(direction), "torch.nn.functional.linear + relu")
+            for direction in ("forward", "backward")]
+
+
 # -- field head -------------------------------------------------------------------
 
 
@@ -585,7 +646,7 @@ def adam_cases(config: MLPConfig, rng) -> list[Case]:
 
 
 def all_cases(n_rays: int, n_samples: int, mlp_widths, n_freqs: int,
-              adam_config: MLPConfig, seed: int = 0) -> list[Case]:
+              adam_config: MLPConfig, fused_mlp_widths=(), seed: int = 0) -> list[Case]:
     """Every stage at ``n_rays`` x ``n_samples`` (the per-sample stages run
     over all ``n_rays * n_samples`` samples); the hash and spherical-harmonics
     encodings where this clnerf has them."""
@@ -599,5 +660,7 @@ def all_cases(n_rays: int, n_samples: int, mlp_widths, n_freqs: int,
         cases += sh_encoding_cases(n, rng)
     for width in mlp_widths:
         cases += mlp_cases(n, width, rng)
+    for width in fused_mlp_widths:
+        cases += fused_mlp_cases(n, width, rng)
     cases += field_head_cases(n, rng) + composite_cases(n_rays, n_samples, rng)
     return cases + loss_cases(n_rays, rng) + adam_cases(adam_config, rng)

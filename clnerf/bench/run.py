@@ -36,6 +36,7 @@ class BenchConfig:
     rays: int  # rays per stage call; per-sample stages run rays x samples_per_ray samples
     samples_per_ray: int
     mlp_widths: tuple  # widths of the width x width dense layers benchmarked
+    fused_mlp_widths: tuple  # widths of the fused width x width networks benchmarked
     n_freqs: int  # octaves of the frequency encoding benchmarked
     adam_mlp: MLPConfig  # the network whose parameters the Adam benchmark updates
     warmup: int  # untimed calls before each measurement
@@ -58,7 +59,8 @@ class BenchConfig:
 def quick_config() -> BenchConfig:
     """A smoke-test run: small sizes, the built-in scene, about 1.5 minutes on 2 cores."""
     return BenchConfig(
-        mode="quick", rays=512, samples_per_ray=64, mlp_widths=(64, 256), n_freqs=10,
+        mode="quick", rays=512, samples_per_ray=64, mlp_widths=(64, 256),
+        fused_mlp_widths=(64,), n_freqs=10,
         adam_mlp=MLPConfig(63, 256, 8, 4, skip=4), warmup=1, repeats=3,
         variants=(Variant("float32"), Variant("float32", FAST_MATH)),
         ceiling_target_s=0.02, ceiling_repeats=7, copy_mib=(4, 16, 128), matmul_n=1024,
@@ -73,7 +75,8 @@ def quick_config() -> BenchConfig:
 def full_config() -> BenchConfig:
     """Realistic sizes (4096 rays x 64 samples), float64 too, longer training."""
     return BenchConfig(
-        mode="full", rays=4096, samples_per_ray=64, mlp_widths=(64, 256), n_freqs=10,
+        mode="full", rays=4096, samples_per_ray=64, mlp_widths=(64, 256),
+        fused_mlp_widths=(16, 32, 64, 128), n_freqs=10,
         adam_mlp=MLPConfig(63, 256, 8, 4, skip=4), warmup=2, repeats=5,
         variants=(Variant("float32"), Variant("float32", FAST_MATH), Variant("float64")),
         ceiling_target_s=0.1, ceiling_repeats=10, copy_mib=(4, 16, 512),
@@ -135,7 +138,7 @@ def kernel_rows(runtimes, ceilings, config: BenchConfig, variants, with_torch, n
     bench = StageBenchmark(runtimes, ceilings, config.warmup, config.repeats, with_torch)
     rows = []
     for case in all_cases(config.rays, config.samples_per_ray, config.mlp_widths,
-                          config.n_freqs, config.adam_mlp):
+                          config.n_freqs, config.adam_mlp, config.fused_mlp_widths):
         log(f"stage {case.stage} {case.direction} ({case.size})")
         try:
             rows += bench.rows(case, variants)
