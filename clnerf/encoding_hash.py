@@ -26,6 +26,8 @@ ways are built (``accumulate``):
 - ``"serial"``: one work-item owns a level and walks every sample block,
   adding plainly; levels have disjoint rows, so nothing races and no atomics
   are needed. L-way parallel: plenty for a CPU, far too little for a GPU.
+  Lane by lane, the 8 corners of a lane together, a row's F features as one
+  vector for F in {2, 4, 8, 16} (the kernel file has the measurements).
 - ``"atomic"``: one work-item per (sample block, level), adding with a
   compare-and-swap loop on the value's bits (int32 for float32; int64,
   ``cl_khr_int64_base_atomics``, for float64). Parallel in every sample:
@@ -33,8 +35,8 @@ ways are built (``accumulate``):
 
 ``"auto"`` takes serial on CPU devices and atomic elsewhere. Measured on PoCL
 (2 cores, S = 262144, L = 16, F = 2, T = 19, float32, the 49 MB gradient
-zeroed first in both): serial 81 ms, atomic 343 ms for uniform positions
-(73 and 287 ms for samples along rays). A locked compare-and-swap costs
+zeroed first in both): serial 52 ms, atomic ~340 ms for uniform positions
+(46 and ~310 ms for samples along rays). A locked compare-and-swap costs
 ~20 cycles and serialises the core's memory traffic, so the atomic kernel
 cannot overlap its cache misses; contention is not the issue on 2 cores.
 Per-work-group partial tables were not built: each group would need its own

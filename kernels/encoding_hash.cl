@@ -186,9 +186,50 @@ INLINE void add_to_table(__global real* element, real value)
 }
 #endif
 
-/* Adds the contributions of block `block`'s samples on level `level`; one
- * pass over the lanes per corner adds all F features of a row (half the
- * time of one pass per feature). */
+/* Without GRAD_ATOMIC, and for F = 2, 4, 8 or 16, a row's F features are
+ * added as one real_row vector (one load, add and store instead of F):
+ * S = 64512 samples along 2304 rays, L = 16, F = 2, T = 17 (model ngp):
+ * 5.7 -> 4.8 ms. The atomic path adds feature by feature (a
+ * compare-and-swap is one element wide). */
+#if !GRAD_ATOMIC && (N_FEATURES == 2 || N_FEATURES == 4 || N_FEATURES == 8 || N_FEATURES == 16)
+#define ROW_VECTORS 1
+typedef CLNERF_CAT(REAL, N_FEATURES) real_row;
+
+/* v[0..F) read as one sequence of 16 F values, v[0] first, is replaced by
+ * its perfect shuffle: out[2 i] = in[i], out[2 i + 1] = in[i + 8 F]. That
+ * rotates the bits of a value's position (f, lane) left by one, so log2 F
+ * shuffles turn feature-major [F][16] into lane-major [16][F]: lane l's row
+ * is real_row l of the array. Component lists compile to one vpermt2ps
+ * per output vector. */
+INLINE void perfect_shuffle(real16 v[N_FEATURES])
+{
+    real16 in[N_FEATURES];
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f)
+        in[f] = v[f];
+#pragma unroll
+    for (int j = 0; j < N_FEATURES / 2; ++j) {
+        const real16 a = in[j], b = in[j + N_FEATURES / 2];
+        v[2 * j] = (real16)(a.s0, b.s0, a.s1, b.s1, a.s2, b.s2, a.s3, b.s3,
+                            a.s4, b.s4, a.s5, b.s5, a.s6, b.s6, a.s7, b.s7);
+        v[2 * j + 1] = (real16)(a.s8, b.s8, a.s9, b.s9, a.sa, b.sa, a.sb, b.sb,
+                                a.sc, b.sc, a.sd, b.sd, a.se, b.se, a.sf, b.sf);
+    }
+}
+#else
+#define ROW_VECTORS 0
+#endif
+
+/* Adds the contributions of block `block`'s samples on level `level`. One
+ * pass over the lanes adds all 8 corners of a lane: consecutive samples of
+ * a ray often share a cell, and a pass per corner made each add wait for
+ * the previous lane's add to the same row (store-to-load forwarding); with
+ * the corners inside, the 8 rows of a cell are 8 independent chains
+ * (9.1 -> 5.7 ms in the setting above). Not kept, all measured slower than
+ * this in that setting: summing the lanes of a run in one cell with a
+ * segmented scan before adding (26% of the lanes end a run on the coarsest
+ * level, 84% on the finest), interleaving two blocks, and prefetching the
+ * next block's rows. */
 INLINE void accumulate_block(__global const real16* x, __global const real16* dy,
                              __global real* grad_table, int n_samples,
                              int block, int level)
@@ -199,19 +240,31 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
 #pragma unroll
     for (int f = 0; f < N_FEATURES; ++f)
         dy_level[f] = dy[block * N_OUTPUTS + level * N_FEATURES + f];
+    /* value[b]: corner b's weight times dy, [F][16] (lane-major [16][F]
+     * after the shuffles); lanes are read through pointers into it. */
+    real16 value[8][N_FEATURES];
 #pragma unroll
     for (int b = 0; b < 8; ++b) {
-        /* Lanes are read through pointers to the vectors' components. */
-        const uint16 element = corners.element[b];
-        real16 value[N_FEATURES];
 #pragma unroll
         for (int f = 0; f < N_FEATURES; ++f)
-            value[f] = corners.weight[b] * dy_level[f];
-        for (int lane = 0; lane < n_lanes; ++lane) {
-            const uint row_start = ((const uint*)&element)[lane];
+            value[b][f] = corners.weight[b] * dy_level[f];
+#if ROW_VECTORS
+#pragma unroll
+        for (int width = 1; width < N_FEATURES; width *= 2)
+            perfect_shuffle(value[b]);
+#endif
+    }
+    for (int lane = 0; lane < n_lanes; ++lane) {
+#pragma unroll
+        for (int b = 0; b < 8; ++b) {
+            const uint row_start = ((const uint*)&corners.element[b])[lane];
+#if ROW_VECTORS
+            *(__global real_row*)(grad_table + row_start) += ((const real_row*)value[b])[lane];
+#else
 #pragma unroll
             for (int f = 0; f < N_FEATURES; ++f)
-                add_to_table(grad_table + row_start + f, ((const real*)&value[f])[lane]);
+                add_to_table(grad_table + row_start + f, ((const real*)&value[b][f])[lane]);
+#endif
         }
     }
 }

@@ -45,6 +45,12 @@ CONFIGS = {
                                       min_resolution=4, max_resolution=40),
     "four_features": HashEncodingConfig(n_levels=2, n_features=4, log2_table_size=8,
                                         min_resolution=5, max_resolution=9),
+    # F = 1 and 3 take the serial kernel's feature-by-feature adds, F = 2, 4
+    # and 16 its row vectors (16: four shuffles, the widest row)
+    "three_features": HashEncodingConfig(n_levels=2, n_features=3, log2_table_size=8,
+                                         min_resolution=4, max_resolution=10),
+    "sixteen_features": HashEncodingConfig(n_levels=2, n_features=16, log2_table_size=7,
+                                           min_resolution=3, max_resolution=8),
     "one_level": HashEncodingConfig(n_levels=1, n_features=2, log2_table_size=12,
                                     min_resolution=7, max_resolution=7),
 }
@@ -332,24 +338,48 @@ def test_portable_gather_agrees_with_the_cpu_one(rt, rng):
 # -- mutations -----------------------------------------------------------------------------
 
 
-def encoding_matches(rt, stage, rng) -> bool:
+def encoding_matches(rt, stage, rng, config=MIXED) -> bool:
     x = positions(rng, 37, np.float64)
-    table = random_table(MIXED, np.float64, rng)
-    dy = rng.normal(size=(37, MIXED.n_outputs))
+    table = random_table(config, np.float64, rng)
+    dy = rng.normal(size=(37, config.n_outputs))
     got, _ = forward(rt, stage, x, table)
     grad = backward(rt, stage, x, dy)
-    return (np.allclose(got, reference_forward(x, table, MIXED), rtol=0, atol=1e-12)
-            and np.allclose(grad, reference_backward(x, dy, MIXED), rtol=0, atol=1e-12))
+    return (np.allclose(got, reference_forward(x, table, config), rtol=0, atol=1e-12)
+            and np.allclose(grad, reference_backward(x, dy, config), rtol=0, atol=1e-12))
 
 
-@pytest.mark.parametrize("accumulate", ACCUMULATE)
-@pytest.mark.parametrize("old,new", [
+COMMON_MUTATIONS = [
     ("(index + (uint)level_offset[level]) * N_FEATURES", "index * N_FEATURES"),  # level offset
     ("(tx ^ ty ^ tz) & TABLE_MASK", "(tx ^ ty) & TABLE_MASK"),                   # hash term
     ("weight[axis][0] = (real)1 - fraction;", "weight[axis][0] = fraction;"),    # weight
-    ("add_to_table(grad_table + row_start + f,", "add_to_table(grad_table + row_start,"),  # feature
-])
-def test_mutations_are_caught(rt, rng, accumulate, old, new):
-    assert encoding_matches(rt, encoder(rt, np.float64, MIXED, accumulate), rng)
+]
+FEATURE_OFFSET = ("add_to_table(grad_table + row_start + f,",
+                  "add_to_table(grad_table + row_start,")
+# (accumulate, config, old, new): each backward path, where it runs. Feature by
+# feature: the atomic kernel and the serial one for F = 3; row vectors: the
+# serial kernel for F = 2 (rows left unshuffled) and F = 4 (shuffled once,
+# not twice).
+PATH_MUTATIONS = [
+    ("atomic", "mixed", *FEATURE_OFFSET),
+    ("serial", "three_features", *FEATURE_OFFSET),
+    ("serial", "mixed", "width < N_FEATURES", "width < 1"),
+    ("serial", "four_features", "width *= 2", "width *= 4"),
+]
+
+
+def check_mutation_is_caught(rt, rng, accumulate, config, old, new):
+    assert encoding_matches(rt, encoder(rt, np.float64, config, accumulate), rng, config)
     source = mutated_source("encoding_hash.cl", old, new)
-    assert not encoding_matches(rt, encoder(rt, np.float64, MIXED, accumulate, source), rng)
+    assert not encoding_matches(rt, encoder(rt, np.float64, config, accumulate, source), rng,
+                                config)
+
+
+@pytest.mark.parametrize("accumulate", ACCUMULATE)
+@pytest.mark.parametrize("old,new", COMMON_MUTATIONS)
+def test_mutations_are_caught(rt, rng, accumulate, old, new):
+    check_mutation_is_caught(rt, rng, accumulate, MIXED, old, new)
+
+
+@pytest.mark.parametrize("accumulate,name,old,new", PATH_MUTATIONS)
+def test_path_mutations_are_caught(rt, rng, accumulate, name, old, new):
+    check_mutation_is_caught(rt, rng, accumulate, CONFIGS[name], old, new)
