@@ -48,6 +48,11 @@ REDUCE_GROUP = 128  # work-group size of the reductions (a build define)
 REDUCE_GROUPS = 64  # work-groups of the first reduction pass (<= REDUCE_GROUP)
 STEPS_PER_DIAGONAL = 1024  # default march step: the box diagonal / this
 OCCUPANCY_BLOCK = 8  # cells along a side of a coarse block (kernels/common.h)
+# The update rule's defaults (see OccupancyGrid's arguments)
+DECAY = 0.95
+OPACITY_THRESHOLD = 0.01
+FRACTION = 0.25
+WARMUP_UPDATES = 2
 
 
 def default_step_size(aabb) -> float:
@@ -81,8 +86,9 @@ class OccupancyGrid(Stage):
     kernel_file = "occupancy.cl"
 
     def __init__(self, rt, dtype, aabb, resolution: int = 128, step_size: float | None = None,
-                 decay: float = 0.95, opacity_threshold: float = 0.01, fraction: float = 0.25,
-                 warmup_updates: int = 2, chunk: int = 1 << 16, seed: int = 0,
+                 decay: float = DECAY, opacity_threshold: float = OPACITY_THRESHOLD,
+                 fraction: float = FRACTION, warmup_updates: int = WARMUP_UPDATES,
+                 chunk: int = 1 << 16, seed: int = 0,
                  source: str | None = None):
         if not 1 <= resolution <= 1024 or chunk < 1:
             raise ValueError(f"occupancy grid: need 1 <= resolution <= 1024 and chunk >= 1, "

@@ -102,14 +102,11 @@ class Trainer:
         self._dcolor = rt.empty((b, 3), dtype)
 
     def _adapt_batch(self):
-        """Keep samples per step near target_samples: rays per step follow the
-        running mean of samples per ray, in multiples of 256 rays."""
-        cfg = self.config
-        per_ray = self.renderer.n_evaluated / self.batch_rays
-        self.samples_per_ray = 0.9 * self.samples_per_ray + 0.1 * per_ray
-        wanted = cfg.target_samples / max(self.samples_per_ray, 1e-3)
-        b = int(np.clip(round(wanted / 256) * 256, 256, cfg.max_batch_rays))
-        if abs(b - self.batch_rays) > 0.1 * self.batch_rays:
+        """Keep samples per step near target_samples (see adapted_batch_rays)."""
+        b, self.samples_per_ray = adapted_batch_rays(self.config, self.batch_rays,
+                                                     self.samples_per_ray,
+                                                     self.renderer.n_evaluated)
+        if b != self.batch_rays:
             self._allocate(b)
 
     def step(self):
@@ -159,6 +156,19 @@ class Trainer:
         return float(loss), float(mse)
 
 
+def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: float,
+                       n_evaluated: int) -> tuple[int, float]:
+    """(rays of the next step, running mean of samples per ray) after a step
+    of batch_rays rays that evaluated n_evaluated samples: the mean moves
+    ``m <- 0.9 m + 0.1 n_evaluated / batch_rays``, and the rays become
+    ``target_samples / m`` in multiples of 256 (within [256,
+    max_batch_rays]) once that differs from batch_rays by more than 10%."""
+    samples_per_ray = 0.9 * samples_per_ray + 0.1 * n_evaluated / batch_rays
+    wanted = config.target_samples / max(samples_per_ray, 1e-3)
+    b = int(np.clip(round(wanted / 256) * 256, 256, config.max_batch_rays))
+    return (b if abs(b - batch_rays) > 0.1 * batch_rays else batch_rays), samples_per_ray
+
+
 RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views
 
 
@@ -181,6 +191,12 @@ def make_grid(rt, dtype, bounds: SceneBounds, config: TrainConfig):
         return None
     from .occupancy import OccupancyGrid
 
-    diagonal = float(np.linalg.norm(np.subtract(bounds.aabb[3:], bounds.aabb[:3])))
     return OccupancyGrid(rt, dtype, bounds.aabb, config.grid_resolution,
-                         step_size=diagonal / config.march_steps_per_diagonal, seed=config.seed)
+                         step_size=march_step_size(bounds, config), seed=config.seed)
+
+
+def march_step_size(bounds: SceneBounds, config: TrainConfig) -> float:
+    """The march step through an occupancy grid: the box diagonal /
+    march_steps_per_diagonal (world units)."""
+    diagonal = float(np.linalg.norm(np.subtract(bounds.aabb[3:], bounds.aabb[:3])))
+    return diagonal / config.march_steps_per_diagonal

@@ -1,6 +1,7 @@
 """The benchmark tool: its exact references and torch twins, then one
 ``clnerf bench --quick`` run whose report is checked for content."""
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -16,10 +17,16 @@ from clnerf.bench import quadrature
 from clnerf.bench.cases import composite_dense, has_module
 from clnerf.bench.profiling import ProfiledRuntime, time_device
 from clnerf.bench.report import write_json
-from clnerf.bench.torch_models import TorchTiny
+from clnerf.bench.curves import held_out_psnr
+from clnerf.bench.torch_models import TorchBackend, TorchNGP, TorchOccupancyGrid, TorchTiny, march
 from clnerf.blocked import to_blocked
 from clnerf.cli import main
+from clnerf.data import load_dataset
+from clnerf.models.ngp import NGPConfig, NGPField
 from clnerf.models.tiny import TinyConfig, TinyField
+from clnerf.sampling import Sampler
+from clnerf.trainer import TrainConfig
+from test_occupancy import BOX, clustered_occupancy, device_march, grid_with, random_rays
 
 ROOT = Path(__file__).resolve().parent.parent
 STAGES = {("rays", "forward"), ("sampling", "forward"), ("encoding_frequency", "forward"),
@@ -134,6 +141,92 @@ def test_torch_tiny_is_the_same_model(rt, rng):
     twin_sigma, twin_rgb = twin(torch.from_numpy(x))
     assert np.allclose(sigma.get(), twin_sigma.detach().numpy(), rtol=1e-10)
     assert np.allclose(rgb.get(), twin_rgb.detach().numpy(), rtol=1e-10)
+
+
+# two dense and two hashed levels, small networks
+SMALL_NGP = NGPConfig(n_levels=4, log2_table_size=12, min_resolution=4, max_resolution=64,
+                      density_width=16, geo_features=8, colour_width=16)
+
+
+def test_torch_ngp_is_the_same_model(rt, rng):
+    """The torch twin with the OpenCL model's parameters gives its outputs
+    and, from the same output gradients, its parameter gradients."""
+    field = NGPField(rt, np.float64, SMALL_NGP, seed=3)
+    twin = TorchNGP(SMALL_NGP).double()
+    assert twin.encoding.n_dense == 2
+    table, *layers = [torch.from_numpy(p.get()) for p, _ in field.parameters()]
+    twin.encoding.load_table(table)
+    twin_layers = [*twin.density_net.parameters(), *twin.colour_net.parameters()]
+    with torch.no_grad():
+        for param, value in zip(twin_layers, layers, strict=True):
+            param.copy_(value)
+    n = 300
+    x = rng.uniform(-1.1, 1.1, (n, 3))  # some outside the cube: clamped to its surface
+    d = rng.standard_normal((n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    sigma, rgb = field.forward(rt.to_device(to_blocked(x)), rt.to_device(to_blocked(d)), n)
+    twin_sigma, twin_rgb = twin(torch.from_numpy(x), torch.from_numpy(d))
+    assert np.allclose(sigma.get(), twin_sigma.detach().numpy(), rtol=1e-10, atol=0)
+    assert np.allclose(rgb.get(), twin_rgb.detach().numpy(), rtol=1e-10, atol=0)
+    assert torch.equal(twin.density(torch.from_numpy(x)), twin_sigma)
+    empty_sigma, empty_rgb = twin(torch.from_numpy(x[:0]), torch.from_numpy(d[:0]))  # no samples
+    assert empty_sigma.shape == (0,) and empty_rgb.shape == (0, 3)
+    dsigma, drgb = rng.standard_normal(n), rng.standard_normal((n, 3))
+    field.backward(rt.to_device(dsigma), rt.to_device(drgb), n)
+    torch.autograd.backward([twin_sigma, twin_rgb], [torch.from_numpy(dsigma),
+                                                     torch.from_numpy(drgb)])
+    grads = [twin.encoding.flat_table(twin.encoding.dense.grad, twin.encoding.hashed.grad)]
+    for (_, grad), twin_grad in zip(field.parameters(), grads + [p.grad for p in twin_layers],
+                                    strict=True):
+        assert np.allclose(grad.get(), twin_grad.numpy(), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("twin_cls,field_cls,config", [
+    (TorchTiny, TinyField, TinyConfig(pos_freqs=4, width=32, depth=3, skip=2)),
+    (TorchNGP, NGPField, SMALL_NGP)], ids=["tiny", "ngp"])
+def test_torch_twins_start_from_the_kernels_parameters(rt, twin_cls, field_cls, config):
+    field = field_cls(rt, np.float32, config, seed=5)
+    twin = twin_cls(config, seed=5)
+    params = [torch.from_numpy(p.get()) for p, _ in field.parameters()]
+    if twin_cls is TorchNGP:
+        table, *params = params
+        assert torch.equal(twin.encoding.flat_table(twin.encoding.dense, twin.encoding.hashed),
+                           table)
+        twin = torch.nn.ModuleList([twin.density_net, twin.colour_net])
+    for twin_param, param in zip(twin.parameters(), params, strict=True):
+        assert torch.equal(twin_param, param)
+
+
+def test_torch_march_keeps_the_kernels_samples(rt, rng):
+    """march through the same occupied cells keeps Sampler.march's samples."""
+    resolution, step = 36, 0.02
+    occupied = clustered_occupancy(rng, resolution)
+    origins, directions = random_rays(rng, 200, np.float64)
+    (t_near, t_far), (_, t_starts, t_ends, ray_indices) = device_march(
+        rt, Sampler(rt, np.float64), origins, directions,
+        grid_with(rt, np.float64, occupied, resolution), step, jitter=False)
+    grid = TorchOccupancyGrid(BOX, resolution, step, torch.Generator())
+    grid.occupied = torch.from_numpy(occupied)
+    ray, t_mid = march(*map(torch.from_numpy, (origins, directions, t_near, t_far)), grid,
+                       jitter=False)
+    assert len(ray) > 1000 and torch.equal(ray, torch.from_numpy(ray_indices).long())
+    assert np.allclose(t_mid.numpy(), (t_starts + t_ends) / 2, rtol=1e-14)
+
+
+def test_torch_ngp_training_learns():
+    """Steps of the ngp recipe (grid updates, marching, adapted batch)
+    raise the held-out PSNR and leave empty space out."""
+    scene = load_dataset(None, 4, progress=False)
+    config = TrainConfig.for_model("ngp", model_config=dataclasses.asdict(SMALL_NGP),
+                                   batch_rays=256, grid_resolution=24, grid_update_every=8,
+                                   target_samples=1 << 15, decay_steps=80)
+    backend = TorchBackend(TorchNGP, scene, config, SMALL_NGP)
+    before = held_out_psnr(backend, scene.test, 1)
+    for _ in range(80):
+        backend.step()
+    assert backend.grid.updates == 10 and backend.grid.occupied.float().mean() < 0.5
+    assert backend.batch_rays > config.batch_rays  # fewer samples per ray: more rays
+    assert held_out_psnr(backend, scene.test, 1) > before + 3
 
 
 def test_profiled_runtime_adds_build_options_and_records_events():

@@ -68,7 +68,9 @@ def quick_config() -> BenchConfig:
         wp_step_stiffness=(10,), wp_dtypes=("float32",),
         training=TrainingPlan(seconds=6.0, first_eval_s=1.5, eval_views=2,
                               train_overrides={},
-                              model_overrides={"tiny": {"width": 64, "depth": 2}}),
+                              # smaller models: both backends take tens of steps in 6 s
+                              model_overrides={"tiny": {"width": 64, "depth": 2},
+                                               "ngp": {"n_levels": 8, "log2_table_size": 15}}),
         data=None, downscale=2)
 
 
