@@ -14,7 +14,7 @@ import torch
 
 from clnerf import reference
 from clnerf.bench import quadrature
-from clnerf.bench.cases import composite_dense, has_module
+from clnerf.bench.cases import RELU_MARGIN, away_from_kink, composite_dense, has_module
 from clnerf.bench.profiling import ProfiledRuntime, time_device
 from clnerf.bench.report import write_json
 from clnerf.bench.curves import held_out_psnr
@@ -348,3 +348,17 @@ def test_markdown_plots_and_summary(quick):
                  "training_psnr.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     assert report["device"]["name"] in stdout and "ceilings:" in stdout
+
+
+def test_benchmark_inputs_keep_off_every_relu_kink():
+    """Through several layers: a unit whose pre-activation float32 rounds
+    across 0 changes its sample's input gradient by about its own size (the
+    fused MLP's backward once showed a 4e-2 'error' from that alone)."""
+    rng = np.random.default_rng(11)
+    layers = [(rng.uniform(-0.3, 0.3, (16, 16)), rng.uniform(-0.3, 0.3, 16)) for _ in range(2)]
+    x = away_from_kink(rng.uniform(-1, 1, (5000, 16)), layers, rng)
+    h = x
+    for weight, bias in layers:
+        z = h @ weight.T + bias
+        assert np.abs(z).min() >= RELU_MARGIN
+        h = np.maximum(z, 0)

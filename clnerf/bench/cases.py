@@ -337,14 +337,21 @@ def sh_encoding_cases(n: int, rng) -> list[Case]:
 RELU_MARGIN = 1e-4  # no benchmark pre-activation lies closer than this to the ReLU kink
 
 
-def away_from_kink(x, weight, bias, rng) -> np.ndarray:
-    """x [n, I] with the samples redrawn whose pre-activations x W^T + b come
-    within RELU_MARGIN of 0, where float32 and float64 may take different
-    branches of the ReLU (an error of the comparison, not of the kernels)."""
-    weight_t, bias32 = weight.T.astype(np.float32), bias.astype(np.float32)
+def away_from_kink(x, layers, rng) -> np.ndarray:
+    """x [n, I] with the samples redrawn whose pre-activations come within
+    RELU_MARGIN of 0 in any of the ReLU layers ``layers`` [(W, b), ...]
+    applied in turn, where float32 and float64 may take different branches
+    of the ReLU (an error of the comparison, not of the kernels: a flipped
+    unit changes its sample's input gradient by about its own size)."""
+    layers32 = [(w.T.astype(np.float32), b.astype(np.float32)) for w, b in layers]
 
     def near_kink(rows):  # float32 suffices: its rounding is far below the margin
-        return (np.abs(rows.astype(np.float32) @ weight_t + bias32) < RELU_MARGIN).any(1)
+        h, near = rows.astype(np.float32), np.zeros(len(rows), bool)
+        for weight_t, bias in layers32:
+            z = h @ weight_t + bias
+            near |= (np.abs(z) < RELU_MARGIN).any(1)
+            h = np.maximum(z, 0)
+        return near
 
     redraw = np.nonzero(near_kink(x))[0]
     while redraw.size:
@@ -359,7 +366,7 @@ def mlp_cases(n: int, width: int, rng) -> list[Case]:
     bound = 1 / np.sqrt(width)
     weight = rng.uniform(-bound, bound, (width, width))
     bias = rng.uniform(-bound, bound, width)
-    x = away_from_kink(rng.uniform(-1, 1, (n, width)), weight, bias, rng)
+    x = away_from_kink(rng.uniform(-1, 1, (n, width)), [(weight, bias)], rng)
     dy = rng.standard_normal((n, width))
     size = f"{n} samples, {width}->{width} relu"
     flops = {"forward": 2.0 * n * width * width, "backward": 4.0 * n * width * width}
@@ -405,18 +412,17 @@ FUSED_DEPTH = 2  # hidden layers of the fused networks benchmarked (3 layers in 
 def fused_mlp_cases(n: int, width: int, rng) -> list[Case]:
     """A fused network of FUSED_DEPTH + 1 width x width layers over n samples,
     forward and backward (the input gradient and every parameter gradient).
-    Hidden activations are relu, as in model ngp. Past the first layer the
-    inputs cannot be kept off the kink, so float32 and float64 may take
-    different branches at a few units; each such unit changes one sample's
-    term of the sums by about its rounding, far below the normwise errors
-    measured (~4e-7 at 32k samples, widths 16 to 128)."""
+    Hidden activations are relu, as in model ngp, with no sample near a kink
+    of any hidden layer (away_from_kink)."""
     config = MLPConfig(width, width, FUSED_DEPTH, width, hidden_activation="relu")
-    x = rng.uniform(-1, 1, (n, width))
+    seed = int(rng.integers(1 << 31))
+    initial = MLP.initial_parameters(config, seed)
+    hidden = list(zip(initial[::2], initial[1::2]))[:FUSED_DEPTH]
+    x = away_from_kink(rng.uniform(-1, 1, (n, width)), hidden, rng)
     dy = rng.standard_normal((n, width))
     size = f"{n} samples, {FUSED_DEPTH + 1} fused {width}->{width} layers, relu"
     layer_flops = 2.0 * n * width * width * (FUSED_DEPTH + 1)
     flops = {"forward": layer_flops, "backward": 2 * layer_flops}
-    seed = int(rng.integers(1 << 31))
 
     def opencl(direction):
         def build(rt, dtype):
@@ -438,9 +444,8 @@ def fused_mlp_cases(n: int, width: int, rng) -> list[Case]:
         def build(tensor):
             import torch
 
-            init = MLP.initial_parameters(config, seed)
             xt = tensor(x, requires_grad=True)
-            params = [tensor(a, requires_grad=True) for a in init]
+            params = [tensor(a, requires_grad=True) for a in initial]
 
             def network():
                 h = xt
