@@ -310,12 +310,15 @@ class MLPConfig:
                  self.width if layer < self.depth else self.n_out)
                 for layer in range(self.depth + 1)]
 
+    def max_width(self) -> int:
+        """The most features any layer reads or writes."""
+        return max(max(i + s, o) for i, s, o in self.layer_sizes())
+
     def fusable(self) -> bool:
         """Whether the fused kernels can run this network: no skip layer, at
         most FUSED_MAX_LAYERS layers, no width above FUSED_MAX_WIDTH."""
-        sizes = self.layer_sizes()
-        return (self.skip is None and len(sizes) <= FUSED_MAX_LAYERS
-                and max(max(i + s, o) for i, s, o in sizes) <= FUSED_MAX_WIDTH)
+        return (self.skip is None and len(self.layer_sizes()) <= FUSED_MAX_LAYERS
+                and self.max_width() <= FUSED_MAX_WIDTH)
 
 
 class FusedMLPKernels(Stage):
@@ -344,7 +347,7 @@ class FusedMLPKernels(Stage):
                          LAYER_IN=listed(i + s for i, s, _ in sizes),
                          LAYER_OUT=listed(o for _, _, o in sizes),
                          LAYER_ACT=listed(ACTIVATIONS[a] for a in activations),
-                         MAX_WIDTH=max(max(i + s, o) for i, s, o in sizes),
+                         MAX_WIDTH=config.max_width(),
                          **REGISTER_BLOCKS)
         # staged real16s per sample block: each layer's input, a ones row, its dz
         rows = sum(i + s + 1 + o for i, s, o in sizes)
@@ -420,8 +423,9 @@ class MLP:
         self._outputs = [self.rt.empty((nb, layer.n_out, BLOCK), self.dtype)
                          for layer in self.layers]
         # ping-pong gradients of the hidden activations: real [NB, width, 16]
-        self._hidden_grads = [self.rt.empty((nb, self.config.width, BLOCK), self.dtype)
-                              for _ in range(2)]
+        # (the per-layer backward only: the fused one keeps them in local memory)
+        self._hidden_grads = [] if self.fused else [
+            self.rt.empty((nb, self.config.width, BLOCK), self.dtype) for _ in range(2)]
         # dL/dx: real [NB, n_in, 16]
         self._input_grad = self.rt.empty((nb, self.config.n_in, BLOCK), self.dtype)
         self._capacity = nb

@@ -159,26 +159,25 @@ __kernel void hash_encode_forward(const int n_samples,
 #if GRAD_ATOMIC
 #ifdef REAL_IS_DOUBLE
 #pragma OPENCL EXTENSION cl_khr_int64_base_atomics : enable
-INLINE void add_to_table(__global real* element, real value)
-{
-    volatile __global long* bits = (volatile __global long*)element;
-    long seen = *bits, expected;
-    do {
-        expected = seen;
-        seen = atom_cmpxchg(bits, expected, as_long(as_double(expected) + value));
-    } while (seen != expected);
-}
+typedef long real_bits;
+#define compare_exchange atom_cmpxchg
+#define as_real_bits as_long
+#define as_real as_double
 #else
+typedef int real_bits;
+#define compare_exchange atomic_cmpxchg
+#define as_real_bits as_int
+#define as_real as_float
+#endif
 INLINE void add_to_table(__global real* element, real value)
 {
-    volatile __global int* bits = (volatile __global int*)element;
-    int seen = *bits, expected;
+    volatile __global real_bits* bits = (volatile __global real_bits*)element;
+    real_bits seen = *bits, expected;
     do {
         expected = seen;
-        seen = atomic_cmpxchg(bits, expected, as_int(as_float(expected) + value));
+        seen = compare_exchange(bits, expected, as_real_bits(as_real(expected) + value));
     } while (seen != expected);
 }
-#endif
 #else
 INLINE void add_to_table(__global real* element, real value)
 {
