@@ -78,7 +78,7 @@ def _number(text: str, kind):
 
 
 def seed_value(text: str) -> int:
-    from .run_record import MAX_SEED
+    from .run.record import MAX_SEED
 
     value = _number(text, int)
     if not 0 <= value <= MAX_SEED:
@@ -116,9 +116,9 @@ def cmd_train(args) -> int:
     """Train a radiance field; see `clnerf train --help`."""
     from .data import load_dataset
     from .runtime import Runtime
-    from .run_record import train_config_from
-    from .training import RunOptions, Run, read_run_checkpoint
-    from .trainer import TrainConfig
+    from .run.record import train_config_from
+    from .run.loop import RunOptions, Run, read_run_checkpoint
+    from .run.step import TrainConfig
 
     given = {dest: getattr(args, dest) for dest in RUN_SETTINGS if getattr(args, dest) is not None}
     resume = None
@@ -194,10 +194,10 @@ def _refuse_existing_run(out: Path, force: bool):
 
 
 def _checkpoint_renderer(args):
-    from .renderer import SceneBounds
+    from .models.renderer import SceneBounds
     from .runtime import Runtime
-    from .trainer import view_renderer
-    from .training import field_from_checkpoint, read_run_checkpoint
+    from .run.step import view_renderer
+    from .run.loop import field_from_checkpoint, read_run_checkpoint
 
     path = Path(args.checkpoint)
     checkpoint = read_run_checkpoint(path / "checkpoint.npz" if path.is_dir() else path)
@@ -212,7 +212,7 @@ def cmd_eval(args) -> int:
     """PSNR (and SSIM) of a checkpoint on a dataset split, as one JSON line."""
     from .data import load_dataset
     from .metrics import psnr, ssim
-    from .renderer import render_image
+    from .models.renderer import render_image
 
     renderer, config, run = _checkpoint_renderer(args)
     scene, data = run["scene"], run["data"]
@@ -247,8 +247,8 @@ def cmd_render(args) -> int:
     from tqdm import tqdm
 
     from .data.transforms import pose_matrix, read_json
-    from .renderer import render_image
-    from .training import orbit_poses, to_uint8
+    from .models.renderer import render_image
+    from .run.loop import orbit_poses, to_uint8
 
     renderer, _, run = _checkpoint_renderer(args)
     scene = run["scene"]

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import adam as adam_module
-from clnerf.adam import BLOCK, ITEM_BLOCKS, Adam, ExponentialDecay
+from clnerf.stages import adam as adam_module
+from clnerf.stages.adam import BLOCK, ITEM_BLOCKS, Adam, ExponentialDecay
 
 from mutation import mutated_source
 from numerics import rel_err

@@ -20,8 +20,8 @@ import pytest
 from clnerf import cli, runtime
 from clnerf.cli import main
 from clnerf.data.cameras import look_at
-from clnerf.run_record import TRAIN_CONFIG_RULES
-from clnerf.trainer import TrainConfig
+from clnerf.run.record import TRAIN_CONFIG_RULES
+from clnerf.run.step import TrainConfig
 
 FAST = ["--model", "tiny", "--batch-rays", "64", "--samples", "8", "--quiet"]
 SIZE = 8  # fixture images are SIZE x SIZE

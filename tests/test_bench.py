@@ -12,20 +12,20 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import reference
+from clnerf.oracle import reference
 from clnerf.bench import quadrature
 from clnerf.bench.cases import RELU_MARGIN, away_from_kink, composite_dense, has_module
 from clnerf.bench.profiling import ProfiledRuntime, time_device
 from clnerf.bench.report import write_json
 from clnerf.bench.curves import held_out_psnr
 from clnerf.bench.torch_models import TorchBackend, TorchNGP, TorchOccupancyGrid, TorchTiny, march
-from clnerf.blocked import to_blocked
+from clnerf.stages.blocked import to_blocked
 from clnerf.cli import main
 from clnerf.data import load_dataset
 from clnerf.models.ngp import NGPConfig, NGPField
 from clnerf.models.tiny import TinyConfig, TinyField
-from clnerf.sampling import Sampler
-from clnerf.trainer import TrainConfig
+from clnerf.stages.sampling import Sampler
+from clnerf.run.step import TrainConfig
 from test_occupancy import BOX, clustered_occupancy, device_march, grid_with, random_rays
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,7 +8,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from clnerf.checkpoint import load_checkpoint
+from clnerf.run.checkpoint import load_checkpoint
 from clnerf.cli import main
 
 FAST = ["--model", "tiny", "--batch-rays", "256", "--samples", "16", "--quiet"]

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import ops, reference
-from clnerf.composite import Composite
+from clnerf.oracle import ops, reference
+from clnerf.stages.composite import Composite
 
 from mutation import mutated_source
 

@@ -25,12 +25,12 @@ import pytest
 import pyopencl as cl
 import torch
 
-from clnerf import reference
-from clnerf.adam import Adam
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.composite import Composite
-from clnerf.field_head import FieldHead
-from clnerf.mlp import DenseLayer
+from clnerf.oracle import reference
+from clnerf.stages.adam import Adam
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.composite import Composite
+from clnerf.stages.field_head import FieldHead
+from clnerf.stages.mlp import DenseLayer
 from clnerf.runtime import FLUSH_DENORMALS, Runtime, read_kernel_source
 
 from numerics import composite_exact, elementwise_rel_err, flush_floor, scaled_err

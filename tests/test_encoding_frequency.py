@@ -1,4 +1,4 @@
-"""kernels/encoding_frequency.cl against clnerf.reference.frequency_encode.
+"""kernels/encoding_frequency.cl against clnerf.oracle.reference.frequency_encode.
 
 Tolerances. float64: 1e-10 relative. float32, against the float64 reference
 evaluated at the same float32 x: the phase 2^k x is a power-of-two scaling,
@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import ops
-from clnerf import reference as ref
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.encoding_frequency import FrequencyEncoding
+from clnerf.oracle import ops
+from clnerf.oracle import reference as ref
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.encoding_frequency import FrequencyEncoding
 from mutation import mutated_source
 
 EPS32 = 2.0**-23

@@ -1,4 +1,4 @@
-"""kernels/encoding_hash.cl against clnerf.reference.hash_encode.
+"""kernels/encoding_hash.cl against clnerf.oracle.reference.hash_encode.
 
 Tolerances. float64: forward within 1e-12 max|table|, table gradient within
 1e-10 of each row's scale A_row = sum of |dy| over the (sample, corner)
@@ -29,10 +29,10 @@ import pyopencl as cl
 import pytest
 import torch
 
-from clnerf import ops
-from clnerf import reference as ref
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.encoding_hash import HashEncoding, HashEncodingConfig, choose_accumulate
+from clnerf.oracle import ops
+from clnerf.oracle import reference as ref
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.encoding_hash import HashEncoding, HashEncodingConfig, choose_accumulate
 from mutation import mutated_source
 
 EPS32 = 2.0**-23

@@ -1,4 +1,4 @@
-"""kernels/encoding_sh.cl against clnerf.reference.sh_encode.
+"""kernels/encoding_sh.cl against clnerf.oracle.reference.sh_encode.
 
 Tolerances. float64: 1e-14 absolute (the values are at most ~1 in size).
 float32, against the float64 reference at the same float32 directions
@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import ops
-from clnerf import reference as ref
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.encoding_sh import SphericalHarmonicsEncoding
+from clnerf.oracle import ops
+from clnerf.oracle import reference as ref
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.encoding_sh import SphericalHarmonicsEncoding
 from mutation import mutated_source
 
 EPS32 = 2.0**-23

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import reference
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.field_head import FieldHead
+from clnerf.oracle import reference
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.field_head import FieldHead
 from clnerf.runtime import real_name
 
 from mutation import mutated_source

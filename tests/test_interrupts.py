@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clnerf import checkpoint
-from clnerf.checkpoint import load_checkpoint, save_checkpoint
+from clnerf.run import checkpoint
+from clnerf.run.checkpoint import load_checkpoint, save_checkpoint
 from clnerf.cli import INTERRUPTED, build_parser, main
 from clnerf.errors import DataError
-from clnerf.training import RunOptions, drop_metrics_after, read_metrics
+from clnerf.run.loop import RunOptions, drop_metrics_after, read_metrics
 
 REPO = Path(__file__).resolve().parent.parent
 FAST = ["--model", "tiny", "--batch-rays", "256", "--samples", "16", "--quiet"]

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import reference
-from clnerf.loss import ColourLoss
+from clnerf.oracle import reference
+from clnerf.stages.loss import ColourLoss
 from clnerf.runtime import real_name
 
 from mutation import mutated_source

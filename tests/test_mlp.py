@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import ops, reference
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.mlp import ACTIVATIONS, MLP, DenseGrads, DenseLayer, MLPConfig
+from clnerf.oracle import ops, reference
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.mlp import ACTIVATIONS, MLP, DenseGrads, DenseLayer, MLPConfig
 
 from mutation import mutated_source
 

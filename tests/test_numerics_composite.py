@@ -29,10 +29,10 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from clnerf import reference
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.composite import Composite
-from clnerf.field_head import FieldHead
+from clnerf.oracle import reference
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.composite import Composite
+from clnerf.stages.field_head import FieldHead
 
 from numerics import composite_exact, flush_floor, scaled_err
 
@@ -158,7 +158,7 @@ def check(rt, dtype, data, up, family):
 
 
 def test_closed_form_reference_matches_torch_autograd(rng):
-    """composite_exact agrees with clnerf.reference.composite and torch
+    """composite_exact agrees with clnerf.oracle.reference.composite and torch
     autograd in float64 where autograd is well defined (finite densities)."""
     rays = [[(x, 0.25) for x in rng.exponential(1.0, n)] for n in (1, 5, 0, 17)]
     sigma, t_start, t_end, packed = pack(rays)

@@ -24,9 +24,9 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from clnerf import reference as ref
-from clnerf.blocked import from_blocked, to_blocked
-from clnerf.encoding_frequency import FrequencyEncoding
+from clnerf.oracle import reference as ref
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.encoding_frequency import FrequencyEncoding
 
 EPS32 = 2.0**-23
 TINY32 = float(np.finfo(np.float32).tiny)
@@ -213,7 +213,7 @@ def test_native_sin_would_fail_the_large_positions(rt, rng):
 # on the row and A_row the sum of their |dy|. Flushed denormals add up to
 # tiny per product: 8 tiny per feature, m_row tiny per row.
 
-from clnerf.encoding_hash import HashEncoding, HashEncodingConfig  # noqa: E402
+from clnerf.stages.encoding_hash import HashEncoding, HashEncodingConfig  # noqa: E402
 
 HASH_CONFIGS = [
     # hashed levels of 64 rows: every row collides many times

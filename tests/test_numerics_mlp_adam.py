@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import ops
-from clnerf.adam import Adam
+from clnerf.oracle import ops
+from clnerf.stages.adam import Adam
 
 from mutation import mutated_source
 from numerics import elementwise_rel_err, flush_floor, rel_err, scaled_err

@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import reference as ref
-from clnerf.blocked import from_blocked
+from clnerf.oracle import reference as ref
+from clnerf.stages.blocked import from_blocked
 from clnerf.data import load_dataset
-from clnerf.occupancy import OCCUPANCY_BLOCK, OccupancyGrid
-from clnerf.rays import Rays
-from clnerf.renderer import Renderer, SceneBounds
-from clnerf.sampling import PackedSamples, Sampler
-from clnerf.trainer import TrainConfig, Trainer
+from clnerf.stages.occupancy import OCCUPANCY_BLOCK, OccupancyGrid
+from clnerf.stages.rays import Rays
+from clnerf.models.renderer import Renderer, SceneBounds
+from clnerf.stages.sampling import PackedSamples, Sampler
+from clnerf.run.step import TrainConfig, Trainer
 from mutation import mutated_source
 
 PHILOX_STREAM_MARCH_JITTER = 3  # kernels/common.h
@@ -83,7 +83,7 @@ def cell_draws(n_cells, seed, step):
 
 
 class ReferenceGrid:
-    """The update of clnerf.occupancy in numpy, in the grid's precision."""
+    """The update of clnerf.stages.occupancy in numpy, in the grid's precision."""
 
     def __init__(self, grid: OccupancyGrid):
         self.g, self.real = grid, grid.dtype.type

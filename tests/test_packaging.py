@@ -12,7 +12,7 @@ import sys
 sys.path.insert(0, sys.argv[1])
 import numpy as np
 import clnerf
-from clnerf.composite import Composite
+from clnerf.stages.composite import Composite
 from clnerf.runtime import get_runtime, kernel_dir
 assert clnerf.__file__.startswith(sys.argv[1]), clnerf.__file__
 assert str(kernel_dir()).startswith(sys.argv[1]), kernel_dir()

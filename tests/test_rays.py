@@ -1,4 +1,4 @@
-"""kernels/rays.cl against clnerf.reference: picks, colours, rays, box clipping.
+"""kernels/rays.cl against clnerf.oracle.reference: picks, colours, rays, box clipping.
 
 Tolerances: float64 to 1e-10 (relative). float32: a ray direction passes
 through about ten roundings (subtraction, division, a 3-term dot product,
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import reference as ref
-from clnerf.rays import Rays
+from clnerf.oracle import reference as ref
+from clnerf.stages.rays import Rays
 from mutation import mutated_source
 from stats import uniform_chi2_pvalue
 

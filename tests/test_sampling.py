@@ -1,4 +1,4 @@
-"""kernels/sampling.cl against clnerf.reference: packing scan, stratified
+"""kernels/sampling.cl against clnerf.oracle.reference: packing scan, stratified
 samples (with and without jitter), sample points; and the Philox generator.
 
 Tolerances: float64 to 1e-10 (relative to the largest t or coordinate).
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from clnerf import reference as ref
-from clnerf.sampling import SCAN_GROUP, PackedSamples, Sampler
+from clnerf.oracle import reference as ref
+from clnerf.stages.sampling import SCAN_GROUP, PackedSamples, Sampler
 from mutation import mutated_source
 from stats import uniform_chi2_pvalue
 

@@ -3,8 +3,8 @@
 import numpy as np
 
 from clnerf.data import load_dataset
-from clnerf.renderer import SceneBounds
-from clnerf.trainer import TrainConfig, Trainer
+from clnerf.models.renderer import SceneBounds
+from clnerf.run.step import TrainConfig, Trainer
 
 
 def test_fifty_kernel_steps_reduce_the_loss(rt):

@@ -15,7 +15,7 @@ and its outputs written once (gathers count the elements touched, not whole
 tables), so an intermediate array written by one kernel and read by the next
 counts twice. Padding of the blocked layout counts: the kernels move it.
 
-Torch equivalents: the :mod:`clnerf.reference` functions where they are
+Torch equivalents: the :mod:`clnerf.oracle.reference` functions where they are
 vectorised; a vectorised torch composite (:func:`composite_dense`) in place of
 the per-ray loop of ``reference.composite``; ``torch.nn.functional.linear``
 for the dense layers; ``torch.optim.Adam(foreach=True)`` for the optimizer.
@@ -30,16 +30,16 @@ from typing import Callable
 
 import numpy as np
 
-from ..adam import Adam
-from ..blocked import BLOCK, from_blocked, n_blocks, to_blocked
-from ..composite import Composite
+from ..stages.adam import Adam
+from ..stages.blocked import BLOCK, from_blocked, n_blocks, to_blocked
+from ..stages.composite import Composite
 from ..data.cameras import focal_from_angle, look_at
-from ..encoding_frequency import FrequencyEncoding
-from ..field_head import FieldHead
-from ..loss import ColourLoss
-from ..mlp import MLP, DenseGrads, DenseLayer, MLPConfig
-from ..rays import Rays
-from ..sampling import PackedSamples, Sampler
+from ..stages.encoding_frequency import FrequencyEncoding
+from ..stages.field_head import FieldHead
+from ..stages.loss import ColourLoss
+from ..stages.mlp import MLP, DenseGrads, DenseLayer, MLPConfig
+from ..stages.rays import Rays
+from ..stages.sampling import PackedSamples, Sampler
 
 AABB = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5)  # the NeRF-synthetic scene box
 NEAR, FAR = 2.0, 6.0
@@ -143,7 +143,7 @@ def rays_cases(n_rays: int, rng) -> list[Case]:
         return Prepared(call, lambda: [a.get() for a in (*picks, rgb, *rays, *bounds)], work)
 
     def torch_(tensor):
-        from .. import reference
+        from ..oracle import reference
 
         images_t = tensor(images.reshape(n_images, pixels, 3))
         poses_t, intrinsics_t = tensor(poses), tensor(intrinsics)
@@ -157,7 +157,7 @@ def rays_cases(n_rays: int, rng) -> list[Case]:
         return compute
 
     return [Case("rays", "forward", f"{n_rays} rays", "gbps", opencl, torch_,
-                 "clnerf.reference (pick_pixels, rays_from_pixels, clip_to_box)")]
+                 "clnerf.oracle.reference (pick_pixels, rays_from_pixels, clip_to_box)")]
 
 
 # -- sampling ---------------------------------------------------------------------
@@ -198,7 +198,7 @@ def sampling_cases(n_rays: int, n_samples: int, rng) -> list[Case]:
         return Prepared(call, results, work)
 
     def torch_(tensor):
-        from .. import reference
+        from ..oracle import reference
 
         o, d, tn, tf = (tensor(a) for a in (origins, directions, t_near, t_far))
 
@@ -213,7 +213,7 @@ def sampling_cases(n_rays: int, n_samples: int, rng) -> list[Case]:
 
     return [Case("sampling", "forward", f"{n_rays} rays x {n_samples} samples", "gbps",
                  opencl, torch_,
-                 "clnerf.reference (sample_edge_offsets, stratified_samples, sample_points)")]
+                 "clnerf.oracle.reference (sample_edge_offsets, stratified_samples, sample_points)")]
 
 
 # -- frequency encoding -----------------------------------------------------------
@@ -242,7 +242,7 @@ def encoding_cases(n: int, n_freqs: int, rng) -> list[Case]:
 
     def torch_(direction):
         def build(tensor):
-            from .. import reference
+            from ..oracle import reference
 
             xt = tensor(x, requires_grad=direction == "backward")
             if direction == "forward":
@@ -252,7 +252,7 @@ def encoding_cases(n: int, n_freqs: int, rng) -> list[Case]:
         return build
 
     return [Case("encoding_frequency", direction, size, "gbps", opencl(direction),
-                 torch_(direction), "clnerf.reference.frequency_encode")
+                 torch_(direction), "clnerf.oracle.reference.frequency_encode")
             for direction in ("forward", "backward")]
 
 
@@ -261,7 +261,7 @@ def hash_encoding_cases(n: int, rng) -> list[Case]:
     forward and backward into the table. Gathers and scatters count the 8
     corners of every level: 8 L F values read forward, read and written
     backward, plus the backward's zeroing of the whole table."""
-    from ..encoding_hash import HashEncoding, HashEncodingConfig
+    from ..stages.encoding_hash import HashEncoding, HashEncodingConfig
 
     config = HashEncodingConfig()
     x = rng.uniform(-1, 1, (n, 3))
@@ -291,7 +291,7 @@ def hash_encoding_cases(n: int, rng) -> list[Case]:
 
     def torch_(direction):
         def build(tensor):
-            from .. import reference
+            from ..oracle import reference
 
             xt = tensor(x)
             table_t = tensor(table, requires_grad=direction == "backward")
@@ -302,14 +302,14 @@ def hash_encoding_cases(n: int, rng) -> list[Case]:
         return build
 
     return [Case("encoding_hash", direction, size, "gbps", opencl(direction), torch_(direction),
-                 "clnerf.reference.hash_encode (gather; autograd scatter-add)")
+                 "clnerf.oracle.reference.hash_encode (gather; autograd scatter-add)")
             for direction in ("forward", "backward")]
 
 
 def sh_encoding_cases(n: int, rng) -> list[Case]:
     """Degree-4 spherical harmonics of n unit directions (forward only:
     nothing upstream of a direction needs a gradient)."""
-    from ..encoding_sh import SphericalHarmonicsEncoding
+    from ..stages.encoding_sh import SphericalHarmonicsEncoding
 
     d = rng.standard_normal((n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -322,13 +322,13 @@ def sh_encoding_cases(n: int, rng) -> list[Case]:
                         nbytes(db, y))
 
     def torch_(tensor):
-        from .. import reference
+        from ..oracle import reference
 
         dt = tensor(d)
         return lambda: [reference.sh_encode(dt)]
 
     return [Case("encoding_sh", "forward", f"{n} directions", "gbps", opencl, torch_,
-                 "clnerf.reference.sh_encode")]
+                 "clnerf.oracle.reference.sh_encode")]
 
 
 # -- dense layers -----------------------------------------------------------------
@@ -490,7 +490,7 @@ def field_head_cases(n: int, rng) -> list[Case]:
 
     def torch_(direction):
         def build(tensor):
-            from .. import reference
+            from ..oracle import reference
 
             rawt = tensor(raw, requires_grad=True)
             if direction == "forward":
@@ -500,7 +500,7 @@ def field_head_cases(n: int, rng) -> list[Case]:
         return build
 
     return [Case("field_head", direction, size, "gbps", opencl(direction), torch_(direction),
-                 "clnerf.reference.field_head")
+                 "clnerf.oracle.reference.field_head")
             for direction in ("forward", "backward")]
 
 
@@ -512,7 +512,7 @@ def composite_dense(sigma, rgb, t_start, t_end, background):
 
     sigma, t_start, t_end: [R, N]; rgb: [R, N, 3]; background: [3].
     Returns (color [R, 3], opacity [R], depth [R]): the formulas of
-    ``clnerf.reference.composite`` over a rectangular batch, with the
+    ``clnerf.oracle.reference.composite`` over a rectangular batch, with the
     transmittance left behind the last sample as exp(-tau_N).
     """
     import torch
@@ -598,7 +598,7 @@ def loss_cases(n_rays: int, rng) -> list[Case]:
     def torch_(tensor):
         import torch
 
-        from .. import reference
+        from ..oracle import reference
 
         p = tensor(pred, requires_grad=True)
         t = tensor(target)
@@ -610,7 +610,7 @@ def loss_cases(n_rays: int, rng) -> list[Case]:
         return compute
 
     return [Case("loss", "forward+backward", f"{n_rays} rays, mse", "gbps", opencl, torch_,
-                 "clnerf.reference.mse_loss + autograd")]
+                 "clnerf.oracle.reference.mse_loss + autograd")]
 
 
 # -- optimizer --------------------------------------------------------------------

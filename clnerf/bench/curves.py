@@ -1,7 +1,7 @@
 """Training: held-out PSNR against training wall time, OpenCL and torch.
 
 Each clnerf model (``clnerf.models.MODELS``) is trained on the device with
-:class:`clnerf.trainer.Trainer`, and, where :mod:`clnerf.bench.torch_models`
+:class:`clnerf.run.step.Trainer`, and, where :mod:`clnerf.bench.torch_models`
 has one, its torch version with the same recipe on the same data, in the
 same run, for the same wall time. Only the steps count as training time
 (each step waits for its result, as ``clnerf train`` does); held-out PSNR is
@@ -25,9 +25,9 @@ import numpy as np
 
 from ..metrics import psnr
 from ..models import MODELS
-from ..renderer import render_image
-from ..trainer import TrainConfig, Trainer, view_renderer
-from ..training import scene_bounds
+from ..models.renderer import render_image
+from ..run.step import TrainConfig, Trainer, view_renderer
+from ..run.loop import scene_bounds
 from .profiling import fastest_torch_threads, time_host
 
 EVAL_CHUNK = 4096  # rays per evaluation batch

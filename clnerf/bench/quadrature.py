@@ -27,8 +27,8 @@ panel's spectral integration matrix (exact for polynomials of degree < 16);
 the tests check it against a closed form and against twice the panels.
 
 Samplers: ``midpoint`` (``Sampler.stratified`` without jitter, the
-evaluation grid), ``stratified`` (with jitter, the training sampler) and,
-where ``clnerf.occupancy`` exists, ``occupancy`` (``Sampler.march`` with a
+evaluation grid), ``stratified`` (with jitter, the training sampler) and
+``occupancy`` (``Sampler.march`` with a
 fixed step ``2 / N`` from a jittered start, through an occupancy grid built
 from the field's exact per-cell maximum, cells with sigma below 1e-7 left
 out; its points are plotted at the mean number of samples kept per ray). Errors are the RMS
@@ -38,14 +38,13 @@ rays (sampling, field, compositing).
 
 from __future__ import annotations
 
-import importlib.util
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.polynomial import legendre
 
-from ..composite import Composite
-from ..sampling import PackedSamples, Sampler
+from ..stages.composite import Composite
+from ..stages.sampling import PackedSamples, Sampler
 from .ceilings import local_size
 from .profiling import time_device
 
@@ -306,14 +305,9 @@ def gauss_legendre_colour(sigma_rgb, rays: RayBatch, background, panels: int = G
 # -- rendering through the pipeline ------------------------------------------------
 
 
-def occupancy_available() -> bool:
-    """Whether this clnerf has an occupancy grid and a marching sampler."""
-    return importlib.util.find_spec("clnerf.occupancy") is not None and hasattr(Sampler, "march")
-
-
 def occupancy_bitfield(field, resolution: int) -> np.ndarray:
     """uint32 [ceil(G^3 / 32)] bits of the cells whose maximum density
-    exceeds OCCUPANCY_SIGMA (layout of clnerf.occupancy: cell (i, j, k), i
+    exceeds OCCUPANCY_SIGMA (layout of clnerf.stages.occupancy: cell (i, j, k), i
     along x, is bit c % 32 of word c / 32, c = (i G + j) G + k)."""
     edges = np.linspace(BOX[0], BOX[3], resolution + 1)  # the box is a cube
     occupied = (field.max_sigma(edges) > OCCUPANCY_SIGMA).reshape(-1)
@@ -345,7 +339,7 @@ class AnalyticRenderer:
 
     def grid(self, field):
         """An OccupancyGrid over the box whose bits are the field's exact occupancy."""
-        from ..occupancy import OccupancyGrid
+        from ..stages.occupancy import OccupancyGrid
 
         grid = OccupancyGrid(self.rt, self.dtype, BOX, OCCUPANCY_RESOLUTION)
         grid.bitfield.set(occupancy_bitfield(field, OCCUPANCY_RESOLUTION))

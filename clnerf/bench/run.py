@@ -14,13 +14,13 @@ import numpy as np
 import pyopencl as cl
 
 from ..errors import ClnerfError
-from ..mlp import MLPConfig
+from ..stages.mlp import MLPConfig
 from ..runtime import has_fp64
 from .cases import all_cases
 from .ceilings import measure_ceilings
 from .curves import TrainingPlan, training_comparison
 from .profiling import ProfiledRuntime
-from .quadrature import fields, occupancy_available, work_precision
+from .quadrature import fields, work_precision
 from .stages import StageBenchmark, Variant
 
 SCHEMA = "clnerf-bench/1"
@@ -151,12 +151,7 @@ def kernel_rows(runtimes, ceilings, config: BenchConfig, variants, with_torch, n
 
 def quadrature_entries(rt, config: BenchConfig, dtypes, notes, log) -> list[dict]:
     """The ``work_precision`` section: every field and sampler in every dtype."""
-    samplers = ["midpoint", "stratified"]
-    if occupancy_available():
-        samplers.append("occupancy")
-    else:
-        notes.append("work precision: clnerf.occupancy (Sampler.march) is absent, "
-                     "occupancy-skipped sampling was not measured")
+    samplers = ["midpoint", "stratified", "occupancy"]
     field_list = fields(config.wp_slab_stiffness, config.wp_step_stiffness)
     exact: dict = {}
     entries = []

@@ -16,7 +16,7 @@ Rendering follows the config as clnerf's renderer does:
   fixed-step marching that keeps only samples in occupied cells
   (:func:`march`), compositing of the packed samples by prefix sums
   (:func:`composite_packed`), and the rays per step adapted to the same
-  samples-per-step target (``clnerf.trainer.adapted_batch_rays``).
+  samples-per-step target (``clnerf.run.step.adapted_batch_rays``).
 
 Random draws (pixels, jitter, grid cells) come from a seeded torch
 generator instead of clnerf's Philox streams: the same distributions, not
@@ -30,17 +30,17 @@ import ctypes
 import numpy as np
 import torch
 
-from .. import reference
-from ..adam import ExponentialDecay
-from ..encoding_hash import HashEncodingConfig
-from ..encoding_sh import N_OUTPUTS as SH_FEATURES
-from ..mlp import MLP, MLPConfig
+from ..oracle import reference
+from ..stages.adam import ExponentialDecay
+from ..stages.encoding_hash import HashEncodingConfig
+from ..stages.encoding_sh import N_OUTPUTS as SH_FEATURES
+from ..stages.mlp import MLP, MLPConfig
 from ..models.ngp import NGPConfig
 from ..models.tiny import TinyConfig
-from ..occupancy import DECAY, FRACTION, OPACITY_THRESHOLD, WARMUP_UPDATES
-from ..sampling import box_to_unit_cube
-from ..trainer import TrainConfig, adapted_batch_rays, march_step_size
-from ..training import scene_bounds
+from ..stages.occupancy import DECAY, FRACTION, OPACITY_THRESHOLD, WARMUP_UPDATES
+from ..stages.sampling import box_to_unit_cube
+from ..run.step import TrainConfig, adapted_batch_rays, march_step_size
+from ..run.loop import scene_bounds
 from .cases import composite_dense
 from .curves import EVAL_CHUNK
 
@@ -138,7 +138,7 @@ def paired_columns(t):
 
 
 class TorchHashGrid(torch.nn.Module):
-    """clnerf's multiresolution hash encoding (``clnerf.encoding_hash``).
+    """clnerf's multiresolution hash encoding (``clnerf.stages.encoding_hash``).
 
     Per level l and axis, ``p = clamp((x + 1) / 2, 0, 1) N_l``, lower vertex
     ``c = min(floor(p), N_l - 1)``, fraction ``w = p - c``; the feature is
@@ -327,7 +327,7 @@ class TorchRenderer(RendererBase):
 
 
 class TorchOccupancyGrid:
-    """clnerf's occupancy grid (``clnerf.occupancy``) in torch: G^3 cells of
+    """clnerf's occupancy grid (``clnerf.stages.occupancy``) in torch: G^3 cells of
     the box, cell (i, j, k) (i along x) flat ``(i G + j) G + k``. An update
     evaluates sigma at one uniform point of each picked cell (all cells in
     the first WARMUP_UPDATES updates, then the occupied ones and each other

@@ -18,16 +18,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..blocked import BLOCK, n_blocks
-from ..encoding_hash import HashEncoding, HashEncodingConfig
-from ..encoding_sh import N_OUTPUTS as SH_FEATURES
-from ..encoding_sh import SphericalHarmonicsEncoding
-from ..field_head import DENSITY_DEFINES, FieldHead
-from ..mlp import MLP, MLPConfig
+from ..stages.blocked import BLOCK, n_blocks
+from ..stages.encoding_hash import HashEncoding, HashEncodingConfig
+from ..stages.encoding_sh import N_OUTPUTS as SH_FEATURES
+from ..stages.encoding_sh import SphericalHarmonicsEncoding
+from ..stages.field_head import DENSITY_DEFINES, FieldHead
+from ..stages.mlp import MLP, MLPConfig
 from .checks import refuse_invalid
 
 
-# Training settings (clnerf.trainer.TrainConfig fields) this model learns
+# Training settings (clnerf.run.step.TrainConfig fields) this model learns
 # fastest with on 100x100 lego on two cores (the README has the figures).
 NGP_TRAINING = dict(batch_rays=2048, n_samples=32, lr=1e-2, lr_final=1e-3, decay_steps=2000,
                     adam_eps=1e-15, adam_beta2=0.99, grid_resolution=64,

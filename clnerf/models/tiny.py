@@ -14,14 +14,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ..blocked import BLOCK, n_blocks
-from ..encoding_frequency import MAX_FREQS, FrequencyEncoding
-from ..field_head import DENSITY_DEFINES, RAW_FEATURES, FieldHead
-from ..mlp import MLP, MLPConfig
+from ..stages.blocked import BLOCK, n_blocks
+from ..stages.encoding_frequency import MAX_FREQS, FrequencyEncoding
+from ..stages.field_head import DENSITY_DEFINES, RAW_FEATURES, FieldHead
+from ..stages.mlp import MLP, MLPConfig
 from .checks import refuse_invalid
 
 
-# Training settings (clnerf.trainer.TrainConfig fields) this model learns
+# Training settings (clnerf.run.step.TrainConfig fields) this model learns
 # fastest with on 100x100 lego on two cores (the README has the figures).
 TINY_TRAINING = dict(batch_rays=1024, n_samples=64, lr=5e-3, lr_final=5e-4,
                      decay_steps=3000, grid_resolution=0)

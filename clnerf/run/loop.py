@@ -22,11 +22,11 @@ import numpy as np
 from tqdm import tqdm
 
 from .checkpoint import atomic_file, load_checkpoint, save_checkpoint
-from .errors import DataError, NumericalError
-from .metrics import psnr, psnr_from_mse, ssim
-from .renderer import SceneBounds, render_image
-from .run_record import check_run_record, model_config_from, train_config_from
-from .trainer import TrainConfig, Trainer, view_renderer
+from ..errors import DataError, NumericalError
+from ..metrics import psnr, psnr_from_mse, ssim
+from ..models.renderer import SceneBounds, render_image
+from .record import check_run_record, model_config_from, train_config_from
+from .step import TrainConfig, Trainer, view_renderer
 
 EVAL_CHUNK = 8192  # rays per evaluation batch
 # Training seconds of the held-out evaluations: round times that runs of any
@@ -312,7 +312,7 @@ def orbit_camera(train) -> dict:
     """Where the training cameras stand, for orbit renders: the world up
     (mean camera up axis), the centre they look around, radius, elevation
     and the intrinsics of the first view."""
-    from .data.cameras import focus_point
+    from ..data.cameras import focus_point
 
     up = train.poses[:, :3, 1].mean(0)
     up = up / np.linalg.norm(up)
@@ -331,7 +331,7 @@ def orbit_camera(train) -> dict:
 def orbit_poses(camera: dict, n_views: int) -> np.ndarray:
     """n_views camera-to-world poses float32 [n, 4, 4] on a circle around the
     scene at the training cameras' mean radius and elevation."""
-    from .data.cameras import look_at
+    from ..data.cameras import look_at
 
     up = np.asarray(camera["up"])
     e1 = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
@@ -347,7 +347,7 @@ def orbit_poses(camera: dict, n_views: int) -> np.ndarray:
 
 def field_from_checkpoint(rt, checkpoint: dict):
     """(field, TrainConfig, run record) rebuilt from a checkpoint."""
-    from .models import MODELS
+    from ..models import MODELS
 
     run, source = checkpoint["run"], checkpoint["path"]
     config = train_config_from(run, source)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .runtime import Runtime, get_runtime, np_real, read_kernel_source, real_name
+from ..runtime import Runtime, get_runtime, np_real, read_kernel_source, real_name
 
 
 class Stage:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .runtime import real_name
+from ..runtime import real_name
 from .stage import Stage
 
 BLOCK = 16  # elements per real16, kernels/common.h

@@ -19,10 +19,10 @@ import math
 import types
 import typing
 
-from .errors import DataError
-from .loss import LOSS_DEFINES
-from .models import MODELS
-from .trainer import TrainConfig
+from ..errors import DataError
+from ..stages.loss import LOSS_DEFINES
+from ..models import MODELS
+from .step import TrainConfig
 
 DTYPES = ("float32", "float64")
 MAX_SEED = 2**64 - 1  # Philox keys and numpy generators take 64-bit seeds

@@ -9,7 +9,7 @@ encoding of degree 4 (fed the direction itself, not ``(d + 1) / 2``)::
     Y4, Y5, Y7 = sqrt(15) / (2 sqrt(pi)) (xy, -yz, -xz)
     Y6         = sqrt(5) (3 z^2 - 1) / (4 sqrt(pi))
     Y8         = sqrt(15) (x^2 - y^2) / (4 sqrt(pi))
-    Y9..Y15    = the band-3 polynomials (kernels/encoding_sh.cl, clnerf.reference.sh_encode)
+    Y9..Y15    = the band-3 polynomials (kernels/encoding_sh.cl, clnerf.oracle.reference.sh_encode)
 
 orthonormal over the unit sphere (``int Y_i Y_j dOmega = delta_ij``). Some
 are written with ``x^2 + y^2 + z^2 = 1`` folded in, so directions must be

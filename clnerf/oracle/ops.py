@@ -13,7 +13,7 @@ import functools
 import numpy as np
 import torch
 
-from .runtime import get_runtime
+from ..runtime import get_runtime
 
 
 @functools.lru_cache(maxsize=None)
@@ -46,7 +46,7 @@ def real_of(t: torch.Tensor) -> str:
 class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, sigma, rgb, t_start, t_end, packed_info, background):
-        from .composite import Composite
+        from ..stages.composite import Composite
 
         st = stage(Composite, real_of(sigma))
         args = [to_cl(t) for t in (sigma, rgb, t_start, t_end)]
@@ -59,7 +59,7 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, dcolor, dopacity, ddepth):
-        from .composite import Composite
+        from ..stages.composite import Composite
 
         (background,) = ctx.saved_tensors
         st = stage(Composite, real_of(dcolor))
@@ -84,7 +84,7 @@ def composite(sigma, rgb, t_start, t_end, packed_info, background):
 
     Returns:
         (color [R, 3], opacity [R], depth [R]); differentiable in sigma, rgb
-        and background. See :mod:`clnerf.composite` for the formulas.
+        and background. See :mod:`clnerf.stages.composite` for the formulas.
     """
     return _Composite.apply(sigma, rgb, t_start, t_end, packed_info, background)
 
@@ -94,14 +94,14 @@ def composite(sigma, rgb, t_start, t_end, packed_info, background):
 
 def to_cl_blocked(t: torch.Tensor):
     """torch [N, F] -> pyopencl real [NB, F, 16] in the blocked layout."""
-    from .blocked import to_blocked
+    from ..stages.blocked import to_blocked
 
     return to_cl(torch.from_numpy(to_blocked(t.detach().cpu().numpy())))
 
 
 def to_torch_blocked(a, n: int) -> torch.Tensor:
     """pyopencl [NB, F, 16] blocked -> torch [N, F] (waits for the queue)."""
-    from .blocked import from_blocked
+    from ..stages.blocked import from_blocked
 
     return torch.from_numpy(from_blocked(a.get(), n))
 
@@ -109,7 +109,7 @@ def to_torch_blocked(a, n: int) -> torch.Tensor:
 class _FrequencyEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, n_freqs, include_input):
-        from .encoding_frequency import FrequencyEncoding
+        from ..stages.encoding_frequency import FrequencyEncoding
 
         st = stage(FrequencyEncoding, real_of(x), n_freqs=n_freqs,
                    include_input=include_input)
@@ -136,7 +136,7 @@ def frequency_encode(x, n_freqs, include_input=True):
     Returns:
         [N, D (include_input + 2 L)]: ``[x,] sin(2^0 x), cos(2^0 x), ...,
         sin(2^(L-1) x), cos(2^(L-1) x)``, each block D wide (no factor of pi);
-        differentiable in x. See :mod:`clnerf.encoding_frequency`.
+        differentiable in x. See :mod:`clnerf.stages.encoding_frequency`.
     """
     return _FrequencyEncode.apply(x, int(n_freqs), bool(include_input))
 
@@ -147,7 +147,7 @@ def frequency_encode(x, n_freqs, include_input=True):
 class _MLPLayer(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, activation):
-        from .mlp import DenseLayer
+        from ..stages.mlp import DenseLayer
 
         n, n_in = x.shape
         st = stage(DenseLayer, real_of(x), n_in=n_in, n_out=weight.shape[0],
@@ -177,7 +177,7 @@ def mlp_layer(x, weight, bias, activation="none"):
 
     Returns:
         act(x @ weight.T + bias) [N, O], differentiable in x, weight and bias.
-        See :mod:`clnerf.mlp` for the kernels.
+        See :mod:`clnerf.stages.mlp` for the kernels.
     """
     return _MLPLayer.apply(x, weight, bias, activation)
 
@@ -188,7 +188,7 @@ def mlp_layer(x, weight, bias, activation="none"):
 class _HashEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, table, config):
-        from .encoding_hash import HashEncoding
+        from ..stages.encoding_hash import HashEncoding
 
         st = stage(HashEncoding, real_of(table), config=config)
         xb = to_cl_blocked(x.to(table.dtype))  # x: real [NB, 3, 16]
@@ -211,12 +211,12 @@ def hash_encode(x, table, config):
         x: [N, 3] positions in [-1, 1] (clamped into the box).
         table: [rows, F] float32 or float64, ``rows = config.n_rows``; x is
             converted to its dtype.
-        config: a :class:`clnerf.encoding_hash.HashEncodingConfig`.
+        config: a :class:`clnerf.stages.encoding_hash.HashEncodingConfig`.
 
     Returns:
         [N, L F] trilinearly interpolated level features, level-major;
         differentiable in the table only (no gradient into x). See
-        :mod:`clnerf.encoding_hash`.
+        :mod:`clnerf.stages.encoding_hash`.
     """
     return _HashEncode.apply(x, table, config)
 
@@ -228,8 +228,8 @@ def sh_encode(d):
     """Degree-4 spherical harmonics (16 values) of unit directions d [N, 3]
     (float32 or float64) with the OpenCL kernel -> [N, 16]. Not
     differentiable: no parameter lies upstream of a direction. See
-    :mod:`clnerf.encoding_sh`."""
-    from .encoding_sh import SphericalHarmonicsEncoding
+    :mod:`clnerf.stages.encoding_sh`."""
+    from ..stages.encoding_sh import SphericalHarmonicsEncoding
 
     st = stage(SphericalHarmonicsEncoding, real_of(d))
     db = to_cl_blocked(d)  # d: real [NB, 3, 16]

@@ -311,7 +311,7 @@ def hash_grid_rows(vertex, resolution, hashed, log2_table_size):
 def hash_grid_corners(x, config):
     """Table rows and trilinear weights of the 8 cell corners of positions x
     [N, 3] in [-1, 1] (clamped into it) on every level of config (a
-    clnerf.encoding_hash.HashEncodingConfig). Per level: ``p = clamp((x + 1)
+    clnerf.stages.encoding_hash.HashEncodingConfig). Per level: ``p = clamp((x + 1)
     / 2, 0, 1) N``, lower vertex ``c = min(floor(p), N - 1)``, fraction
     ``w = p - c``; corner b = (b_x, b_y, b_z) = bits of 0..7 (b_x lowest) is
     row ``offset + row(c + b)`` with weight ``prod_axes (b ? w : 1 - w)``.

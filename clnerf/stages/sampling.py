@@ -128,7 +128,7 @@ class Sampler(Stage):
 
         origins, directions: real [R, 3] (world units); t_near, t_far: real
         [R] from :meth:`Rays.clip_to_box`; grid: an
-        :class:`clnerf.occupancy.OccupancyGrid` (its ``aabb``, ``resolution``,
+        :class:`clnerf.stages.occupancy.OccupancyGrid` (its ``aabb``, ``resolution``,
         ``cells_per_unit``, ``block_resolution``, ``block_size``, ``bitfield``:
         uint32 [ceil(G^3 / 32)] and ``block_bitfield``: uint32 [ceil(B^3 / 32)]).
         """

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .blocked import BLOCK, n_blocks
-from .composite import Composite
-from .rays import Rays
-from .sampling import PackedSamples, Sampler
+from ..stages.blocked import BLOCK, n_blocks
+from ..stages.composite import Composite
+from ..stages.rays import Rays
+from ..stages.sampling import PackedSamples, Sampler
 
 
 @dataclass(frozen=True)
@@ -38,14 +38,14 @@ class Renderer:
     """Renders ray batches through ``field``.
 
     Without ``grid``: ``n_samples`` stratified samples per ray. With an
-    :class:`clnerf.occupancy.OccupancyGrid`: samples every ``grid.step_size``
+    :class:`clnerf.stages.occupancy.OccupancyGrid`: samples every ``grid.step_size``
     in the grid's occupied cells (:meth:`Sampler.march`), at most
     ``max_samples`` per ray; the sample buffers start at ``n_samples`` slots
     per ray and double whenever a batch fills them (that batch is marched
     again), so no batch loses samples to the capacity.
 
     ``transmittance_stop`` (e.g. 1e-4) builds the compositing with early ray
-    termination (see :mod:`clnerf.composite` for its error bound); None
+    termination (see :mod:`clnerf.stages.composite` for its error bound); None
     composites every sample.
 
     Buffers are sized on the first batch and reused while the batch size

@@ -17,7 +17,7 @@ Loading refuses, with a DataError naming the file and the array or field:
 a missing file, anything that is not a complete zip archive, arrays that
 would need pickle, another format or version, misnumbered, non-float or
 non-finite arrays. The run record's fields are checked by
-:mod:`clnerf.run_record`.
+:mod:`clnerf.run.record`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 
 FORMAT = "clnerf-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .adam import Adam, ExponentialDecay
-from .loss import ColourLoss
-from .models import MODELS
-from .renderer import Renderer, SceneBounds
+from ..stages.adam import Adam, ExponentialDecay
+from ..stages.loss import ColourLoss
+from ..models import MODELS
+from ..models.renderer import Renderer, SceneBounds
 
 
 @dataclass
@@ -189,7 +189,7 @@ def make_grid(rt, dtype, bounds: SceneBounds, config: TrainConfig):
     """The occupancy grid the config asks for, or None."""
     if not config.grid_resolution:
         return None
-    from .occupancy import OccupancyGrid
+    from ..stages.occupancy import OccupancyGrid
 
     return OccupancyGrid(rt, dtype, bounds.aabb, config.grid_resolution,
                          step_size=march_step_size(bounds, config), seed=config.seed)

@@ -1,7 +1,7 @@
 """Dense layers and MLPs on blocked activations (kernels/mlp.cl).
 
 A :class:`DenseLayer` computes, for n samples in the blocked layout
-``real [NB, F, 16]`` (:mod:`clnerf.blocked`)::
+``real [NB, F, 16]`` (:mod:`clnerf.stages.blocked`)::
 
     z = x W^T + b,    y = act(z),    act in {none, relu, sigmoid}
 

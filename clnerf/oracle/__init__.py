@@ -1,0 +1,1 @@
+"""The torch oracle (imports torch): references and autograd ops for tests."""

@@ -1,0 +1,1 @@
+"""A training run: one step, the loop, checkpoints and the run record."""

@@ -1,0 +1,1 @@
+"""Pipeline stages: one wrapper per kernels/*.cl file."""
