@@ -9,6 +9,13 @@
 #define REAL float
 #endif
 
+/* Passing a real16 by value to a helper is an ABI note on x86 CPUs without
+ * AVX-512 (clang's -Wpsabi); every call is inside one program, so it is
+ * harmless and would only fill the build log. */
+#if defined(__clang__)
+#pragma clang diagnostic ignored "-Wpsabi"
+#endif
+
 #ifdef REAL_IS_DOUBLE
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 #endif
