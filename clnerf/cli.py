@@ -31,14 +31,15 @@ RUN_SETTINGS = {  # train options that a run keeps for good (by dest), with thei
     "seed": "--seed", "downscale": "--downscale", "background": "--background"}
 CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed")  # those TrainConfig overrides
 NEW_RUN_DEFAULTS = {"model": "ngp", "downscale": 1, "background": (1.0, 1.0, 1.0)}
+RUNS_FOLDER = "runs"  # where a run without --out goes: runs/<data name>[-k]
 VIDEO_WRITERS = {".gif": (), ".mp4": ("av", "imageio_ffmpeg")}  # suffix: modules, any of
 
 
 def cmd_devices(args) -> int:
     """Print the OpenCL platforms and devices with their key properties."""
-    from .runtime import Runtime, list_devices
-
     import pyopencl as cl
+
+    from .runtime import Runtime, list_devices
 
     list_devices()  # raises DeviceError, with an install hint, when there is none
     for p_index, platform in enumerate(cl.get_platforms()):
@@ -115,12 +116,14 @@ def background_colour(text: str) -> tuple:
 def cmd_train(args) -> int:
     """Train a radiance field; see `clnerf train --help`."""
     from .data import load_dataset
-    from .runtime import Runtime
+    from .run.loop import Run, RunOptions
     from .run.record import train_config_from
-    from .run.loop import RunOptions, Run, read_run_checkpoint
+    from .run.saved import read_run_checkpoint
     from .run.step import TrainConfig
+    from .runtime import Runtime
 
     given = {dest: getattr(args, dest) for dest in RUN_SETTINGS if getattr(args, dest) is not None}
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     resume = None
     if args.resume:
         resume = read_run_checkpoint(Path(args.resume) / "checkpoint.npz")
@@ -133,20 +136,21 @@ def cmd_train(args) -> int:
         data_path = args.data or data["path"]
         out = Path(args.out or args.resume)
     else:
-        if not args.out:
-            raise UsageError("train: --out DIR is required (or --resume DIR)")
-        out = Path(args.out)
         settings = {**NEW_RUN_DEFAULTS, **given}
         config = TrainConfig.for_model(settings["model"], **{
             dest: settings[dest] for dest in CONFIG_SETTINGS if dest in settings})
         data_path = args.data
+        out = Path(args.out) if args.out else None
     new_folder = resume is None or out.resolve() != Path(args.resume).resolve()
-    if new_folder:
+    if new_folder and out is not None:  # before the data is read: a mistake shows at once
         _refuse_existing_run(out, args.force)
     downscale, background = settings["downscale"], settings["background"]
     dataset = load_dataset(data_path, downscale, background,
                            allow_outside=args.allow_outside, seed=config.seed,
                            progress=not args.quiet)
+    if out is None:
+        out = fresh_run_folder(Path(RUNS_FOLDER) / dataset.name)
+        log(f"clnerf: no --out given: writing a new run folder, {out}")
     rt = Runtime(args.device)
     if new_folder and args.force:  # only now that the data and the device are good
         for name in RUN_FILES:
@@ -154,7 +158,6 @@ def cmd_train(args) -> int:
     data_info = {"path": None if data_path is None else str(Path(data_path).resolve()),
                  "name": dataset.name, "downscale": downscale,
                  "background": [float(v) for v in background], "split_rule": dataset.split_rule}
-    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     log(f"clnerf: {dataset.name} ({dataset.source}): {dataset.train.num_views} training and "
         f"{dataset.test.num_views} held-out views ({dataset.split_rule}), "
         f"{dataset.height}x{dataset.width}")
@@ -166,14 +169,26 @@ def cmd_train(args) -> int:
         minutes = DEFAULT_MINUTES
     final = run.train(RunOptions(minutes=minutes, steps=steps,
                                  checkpoint_every_s=args.checkpoint_every,
-                                 progress=not args.quiet))
+                                 eval_views_every=args.eval_views, progress=not args.quiet))
     steps_done = run.trainer.step_count
     print(json.dumps({"step": steps_done, "train_seconds": round(run.train_seconds, 2),
                       "steps_per_s": round(steps_done / max(run.train_seconds, 1e-9), 2),
                       "samples_per_s": round(final["samples_per_s"]),
                       "test_psnr": round(final["psnr"], 3), "test_ssim": round(final["ssim"], 4),
+                      "test_views": final["n_views"],
                       "interrupted": final["interrupted"], "out": str(out)}))
     return INTERRUPTED if final["interrupted"] else 0
+
+
+def fresh_run_folder(base: Path) -> Path:
+    """``base`` if it holds no run, else the first of ``base-2``, ``base-3``, ...
+    that does not exist."""
+    if not base.exists():
+        return base
+    k = 2
+    while Path(f"{base}-{k}").exists():
+        k += 1
+    return Path(f"{base}-{k}")
 
 
 def _refuse_changed_settings(given: dict, stored: dict):
@@ -193,51 +208,36 @@ def _refuse_existing_run(out: Path, force: bool):
                          "or --resume to continue it")
 
 
-def _checkpoint_renderer(args):
-    from .models.renderer import SceneBounds
-    from .runtime import Runtime
-    from .run.step import view_renderer
-    from .run.loop import field_from_checkpoint, read_run_checkpoint
-
-    path = Path(args.checkpoint)
-    checkpoint = read_run_checkpoint(path / "checkpoint.npz" if path.is_dir() else path)
-    rt = Runtime(args.device)
-    field, config, run = field_from_checkpoint(rt, checkpoint)
-    scene = run["scene"]
-    bounds = SceneBounds(tuple(scene["aabb"]), scene["near"], scene["far"])
-    return view_renderer(rt, field, bounds, config), config, run
-
-
 def cmd_eval(args) -> int:
     """PSNR (and SSIM) of a checkpoint on a dataset split, as one JSON line."""
     from .data import load_dataset
-    from .metrics import psnr, ssim
-    from .models.renderer import render_image
+    from .run.evaluation import evaluate_views
+    from .run.saved import load_saved_model
+    from .runtime import Runtime
 
-    renderer, config, run = _checkpoint_renderer(args)
-    scene, data = run["scene"], run["data"]
-    dataset = load_dataset(args.data, data["downscale"], tuple(scene["background"]),
-                           allow_outside=args.allow_outside, seed=config.seed, progress=False)
-    if (dataset.height, dataset.width) != (scene["height"], scene["width"]):
-        factor = data["downscale"] * dataset.height / scene["height"]
-        if factor != int(factor) or dataset.width * data["downscale"] != factor * scene["width"]:
-            raise DataError(f"{args.data}: images are {dataset.height}x{dataset.width} at "
-                            f"downscale {data['downscale']}, the checkpoint was trained at "
-                            f"{scene['height']}x{scene['width']}: no integer downscale matches")
-        dataset = load_dataset(args.data, int(factor), tuple(scene["background"]),
-                               allow_outside=args.allow_outside, seed=config.seed,
-                               progress=False)
-    split = dataset.train if args.split == "train" else dataset.test
-    scores, ssims = [], []
-    for v in range(split.num_views):
-        image = render_image(renderer, split.poses[v], split.intrinsics[v], split.height,
-                             split.width, scene["background"])["color"]
-        scores.append(psnr(image, split.images[v]))
-        ssims.append(ssim(image, split.images[v]))
-    print(json.dumps({"split": args.split, "split_rule": dataset.split_rule,
-                      "n_views": split.num_views, "psnr": round(float(np.mean(scores)), 4),
-                      "ssim": round(float(np.mean(ssims)), 4),
-                      "views": {n: round(s, 4) for n, s in zip(split.names, scores)}}))
+    model = load_saved_model(Runtime(args.device), args.checkpoint)
+    scene, trained_on = model.scene, model.run["data"]
+    data_path = args.data if args.data is not None else trained_on["path"]
+    if args.data is None and data_path is not None and not Path(data_path).exists():
+        raise DataError(f"{data_path}: the data this run was trained on is not there any more; "
+                        "give the dataset to evaluate on: clnerf eval CHECKPOINT DATA")
+    dataset = load_dataset(data_path, background=tuple(scene["background"]),
+                           size=(scene["height"], scene["width"]), splits=(args.split,),
+                           allow_outside=args.allow_outside, seed=model.config.seed,
+                           progress=not args.quiet)
+    split = dataset.split(args.split)
+    views = np.arange(0, split.num_views, args.views)
+    if not args.quiet:
+        which = "the data it was trained on" if args.data is None else "given"
+        print(f"clnerf: evaluating {model.path} on {dataset.name} ({dataset.source}, {which}): "
+              f"{args.split} split ({dataset.split_rule}), {views.size} of {split.num_views} "
+              f"views at {split.width}x{split.height}", file=sys.stderr)
+    result = evaluate_views(model.renderer(), split, views, model.background,
+                            progress=not args.quiet)
+    print(json.dumps({"checkpoint": model.path, "data": dataset.source, "split": args.split,
+                      "split_rule": dataset.split_rule, "n_views": result["n_views"],
+                      "of": result["of"], "psnr": round(result["psnr"], 4),
+                      "ssim": round(result["ssim"], 4), "views": result["views"]}))
     return 0
 
 
@@ -246,29 +246,28 @@ def cmd_render(args) -> int:
     import imageio.v3 as iio
     from tqdm import tqdm
 
-    from .data.transforms import pose_matrix, read_json
     from .models.renderer import render_image
-    from .run.loop import orbit_poses, to_uint8
+    from .outputs.camera_paths import cameras_from_file, orbit_poses
+    from .run.evaluation import to_uint8
+    from .run.saved import load_saved_model
+    from .runtime import Runtime
 
-    renderer, _, run = _checkpoint_renderer(args)
-    scene = run["scene"]
-    camera = scene["camera"]
+    model = load_saved_model(Runtime(args.device), args.checkpoint)
+    camera = model.scene["camera"]
     if args.orbit:
         poses = orbit_poses(camera, args.orbit)
+        intrinsics = np.tile(np.float32(camera["intrinsics"]), (args.orbit, 1))
     else:
-        path = Path(args.poses)
-        frames = read_json(path).get("frames")
-        if not isinstance(frames, list) or not frames:
-            raise DataError(f"{path}: field 'frames' must be a non-empty list")
-        poses = np.stack([pose_matrix(f.get("transform_matrix") if isinstance(f, dict) else None,
-                                      f"{path}: frames[{k}].transform_matrix")
-                          for k, f in enumerate(frames)])
+        poses, intrinsics = cameras_from_file(Path(args.poses), camera,
+                                              model.run["data"]["downscale"])
+    renderer = model.renderer()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     frames = []
-    for k, pose in enumerate(tqdm(poses, unit="view", disable=args.quiet, leave=False)):
-        image = to_uint8(render_image(renderer, pose, camera["intrinsics"], camera["height"],
-                                      camera["width"], scene["background"])["color"])
+    for k, (pose, intr) in enumerate(tqdm(list(zip(poses, intrinsics)), unit="view",
+                                          disable=args.quiet, leave=False)):
+        image = to_uint8(render_image(renderer, pose, intr, camera["height"], camera["width"],
+                                      model.background)["color"])
         iio.imwrite(out / f"{k:04d}.png", image)
         frames.append(image)
     if args.video:
@@ -298,7 +297,8 @@ def build_parser() -> argparse.ArgumentParser:
                            description="Train a radiance field. Without DATA: the built-in scene.")
     train.add_argument("data", nargs="?", default=None,
                        help="Blender/NeRF-synthetic folder, transforms.json, or tiny-NeRF .npz")
-    train.add_argument("--out", help="run folder (checkpoint, metrics, plot, renders)")
+    train.add_argument("--out", help="run folder (checkpoint, metrics, plot, renders); default "
+                                      f"a new {RUNS_FOLDER}/<data name> (-2, -3, ... if taken)")
     budget = train.add_mutually_exclusive_group()
     budget.add_argument("--minutes", type=positive_float,
                         help=f"training wall time (default {DEFAULT_MINUTES:g} without --steps)")
@@ -319,15 +319,22 @@ def build_parser() -> argparse.ArgumentParser:
                        help="continue the run in DIR with its own settings; --steps and "
                             "--minutes count from the run's start")
     train.add_argument("--force", action="store_true", help="overwrite an existing run in --out")
+    train.add_argument("--eval-views", type=positive_int, default=1, metavar="K",
+                       help="score every K-th held-out view (default 1: all of them at the "
+                            "end; `clnerf eval RUN` scores all of them later)")
     train.add_argument("--checkpoint-every", type=positive_float, default=30.0, metavar="S",
-                       help="seconds of training between checkpoints (default 30)")
+                       help="wall-clock seconds between checkpoints (default 30)")
     train.set_defaults(func=cmd_train)
 
     evaluate = sub.add_parser("eval", help="PSNR of a checkpoint on a dataset split")
     evaluate.add_argument("checkpoint", help="checkpoint.npz or its run folder")
     evaluate.add_argument("data", nargs="?", default=None,
-                          help="the dataset (default: the built-in scene)")
+                          help="the dataset, at any resolution the model's divides (default: "
+                               "the data the run was trained on); a folder holding only a "
+                               "test split will do")
     evaluate.add_argument("--split", choices=["test", "train"], default="test")
+    evaluate.add_argument("--views", type=positive_int, default=1, metavar="K",
+                          help="evaluate every K-th view of the split (default 1: all)")
     evaluate.set_defaults(func=cmd_eval)
 
     render = sub.add_parser("render", help="render novel views of a checkpoint")

@@ -7,12 +7,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
+from numerics import rel_err
 
 from clnerf.stages import adam as adam_module
 from clnerf.stages.adam import BLOCK, ITEM_BLOCKS, Adam, ExponentialDecay
-
-from mutation import mutated_source
-from numerics import rel_err
 
 SHAPES = [(1,), (17,), (64, 33), (3, 5, 7)]
 STEPS = 20

@@ -239,8 +239,14 @@ def test_bad_arguments_exit_2_with_usage(capsys, argv, fragments):
     fails(capsys, argv, 2, "usage: clnerf", *fragments)
 
 
-def test_train_needs_an_out_folder(capsys):
-    fails(capsys, ["train", "--steps", "1"], 2, "clnerf: error:", "--out DIR is required")
+def test_train_without_out_writes_a_new_folder_under_runs(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for expected in ("runs/builtin", "runs/builtin-2"):
+        assert main(["train", "--steps", "1", *FAST[:-1]]) == 0
+        captured = capsys.readouterr()
+        assert f"no --out given: writing a new run folder, {expected}" in captured.err
+        assert json.loads(captured.out.splitlines()[-1])["out"] == expected
+        assert (tmp_path / expected / "checkpoint.npz").is_file()
 
 
 def test_out_that_is_a_file_is_refused(capsys, tmp_path):
@@ -307,7 +313,8 @@ def replace(name: str, value):
 
 
 CHECKPOINT_CASES = {
-    "version 2": (replace("version", np.array(2)), ["field 'version' is 2", "version 1"]),
+    "version 3": (replace("version", np.array(3)), ["field 'version' is 3", "version 2"]),
+    "version 1": (replace("version", np.array(1)), ["field 'version' is 1", "no occupancy grid"]),
     "no version": (remove("version"), ["field 'version' is None"]),
     "another format": (replace("format", np.array("other")), ["not a clnerf checkpoint"]),
     "pickled object": (replace("evil", np.array([{"a": 1}], dtype=object)),
@@ -350,6 +357,12 @@ CHECKPOINT_CASES = {
     "beta2 of 1": (run_edit(set_in("train_config", "adam_beta2", 1.0)),
                    ["run.train_config.adam_beta2", "[0, 1)"]),
     "step not an integer": (run_edit(set_in("step", 2.5)), ["run.step", "an integer >= 0"]),
+    "no adapted batch": (run_edit(lambda run: run.pop("batch_rays")),
+                         ["run", "missing field 'batch_rays'"]),
+    "negative samples per ray": (run_edit(set_in("samples_per_ray", -1.0)),
+                                 ["run.samples_per_ray", "a number >= 0"]),
+    "a grid the model lacks": (lambda arrays: arrays.update(GRID_ARRAYS),
+                               ["holds an occupancy grid but its model has none"]),
     "no scene": (run_edit(lambda run: run.pop("scene")), ["run.scene", "expected an object"]),
     "scene without a camera": (run_edit(lambda run: run["scene"].pop("camera")),
                                ["run.scene", "missing field 'camera'"]),
@@ -366,6 +379,40 @@ CHECKPOINT_CASES = {
                          ids=CHECKPOINT_CASES.keys())
 def test_bad_checkpoint_is_a_data_error(trained, tmp_path, capsys, change, fragments):
     path = rewritten(trained, tmp_path, change)
+    fails(capsys, ["eval", path, "--quiet"], 2, "clnerf: error:", str(path), *fragments)
+
+
+@pytest.fixture(scope="module")
+def trained_with_grid(tmp_path_factory) -> Path:
+    """checkpoint.npz of a short run of model ngp (with an occupancy grid)."""
+    out = tmp_path_factory.mktemp("trained_ngp")
+    assert main(["train", "--out", str(out), "--steps", "2", "--model", "ngp", "--quiet"]) == 0
+    return out / "checkpoint.npz"
+
+
+def scaled(name: str, factor):
+    return lambda arrays: arrays.update({name: arrays[name] * factor})
+
+
+GRID_CASES = {
+    "no grid": (lambda arrays: [arrays.pop(k) for k in GRID_ARRAYS],
+                ["holds none but its model has one"]),
+    "grid without densities": (remove("grid/density"), ["the occupancy grid lacks grid/density"]),
+    "negative density": (scaled("grid/density", -1.0), ["grid/density", "negative"]),
+    "density of another size": (lambda arrays: arrays.update({"grid/density": np.zeros(8, np.float32)}),
+                                ["grid density is float32 [8]", "[262144]"]),
+    "bitfield of floats": (lambda arrays: arrays.update({"grid/bitfield": np.zeros(8192, np.float32)}),
+                           ["grid/bitfield", "damaged"]),
+    "updates not a scalar": (replace("grid/updates", np.zeros(2, np.int64)), ["grid/updates"]),
+}
+GRID_ARRAYS = {"grid/density": np.zeros(8, np.float32), "grid/bitfield": np.zeros(1, np.uint32),
+               "grid/updates": np.array(1)}
+
+
+@pytest.mark.parametrize("change, fragments", GRID_CASES.values(), ids=GRID_CASES.keys())
+def test_bad_occupancy_grid_is_a_data_error(trained_with_grid, tmp_path, capsys, change,
+                                            fragments):
+    path = rewritten(trained_with_grid, tmp_path, change)
     fails(capsys, ["eval", path, "--quiet"], 2, "clnerf: error:", str(path), *fragments)
 
 

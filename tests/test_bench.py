@@ -11,22 +11,34 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_occupancy import (
+    BOX,
+    clustered_occupancy,
+    device_march,
+    grid_with,
+    random_rays,
+)
 
-from clnerf.oracle import reference
 from clnerf.bench import quadrature
-from clnerf.bench.cases import RELU_MARGIN, away_from_kink, composite_dense, has_module
+from clnerf.bench.cases import RELU_MARGIN, away_from_kink, composite_dense
+from clnerf.bench.curves import held_out_psnr
 from clnerf.bench.profiling import ProfiledRuntime, time_device
 from clnerf.bench.report import write_json
-from clnerf.bench.curves import held_out_psnr
-from clnerf.bench.torch_models import TorchBackend, TorchNGP, TorchOccupancyGrid, TorchTiny, march
-from clnerf.stages.blocked import to_blocked
+from clnerf.bench.torch_models import (
+    TorchBackend,
+    TorchNGP,
+    TorchOccupancyGrid,
+    TorchTiny,
+    march,
+)
 from clnerf.cli import main
 from clnerf.data import load_dataset
 from clnerf.models.ngp import NGPConfig, NGPField
 from clnerf.models.tiny import TinyConfig, TinyField
-from clnerf.stages.sampling import Sampler
+from clnerf.oracle import reference
 from clnerf.run.step import TrainConfig
-from test_occupancy import BOX, clustered_occupancy, device_march, grid_with, random_rays
+from clnerf.stages.blocked import to_blocked
+from clnerf.stages.sampling import Sampler
 
 ROOT = Path(__file__).resolve().parent.parent
 STAGES = {("rays", "forward"), ("sampling", "forward"), ("encoding_frequency", "forward"),
@@ -34,9 +46,8 @@ STAGES = {("rays", "forward"), ("sampling", "forward"), ("encoding_frequency", "
           ("mlp256", "forward"), ("mlp256", "backward"),
           ("fused_mlp64", "forward"), ("fused_mlp64", "backward"), ("field_head", "forward"),
           ("field_head", "backward"), ("composite", "forward"), ("composite", "backward"),
-          ("loss", "forward+backward"), ("adam", "step")}
-OPTIONAL_STAGES = {"encoding_hash": {("encoding_hash", "forward"), ("encoding_hash", "backward")},
-                   "encoding_sh": {("encoding_sh", "forward")}}  # module -> its stages
+          ("loss", "forward+backward"), ("adam", "step"), ("encoding_hash", "forward"),
+          ("encoding_hash", "backward"), ("encoding_sh", "forward")}
 # float32 against float64, normwise. The kernels' own rounding (arithmetic
 # error, same rounded inputs) is a few ulps, except in the hash grid, whose
 # float32 position-to-cell map resolves a cell fraction at the finest level
@@ -287,9 +298,7 @@ def test_report_describes_the_device(quick):
 
 def test_every_stage_is_timed_and_checked(quick):
     kernels = quick[0]["kernels"]
-    expected = STAGES.union(*(stages for module, stages in OPTIONAL_STAGES.items()
-                              if has_module(module)))
-    assert {(k["stage"], k["direction"]) for k in kernels} == expected
+    assert {(k["stage"], k["direction"]) for k in kernels} == STAGES
     for k in kernels:
         name = f"{k['stage']} {k['direction']} {k['dtype']} {k['build_options']}"
         assert finite_positive(k["median_s"]) and finite_positive(k["min_s"]), name
@@ -336,6 +345,31 @@ def test_training_curves_of_both_backends(quick):
         assert all(math.isfinite(p["psnr"]) for p in curve)
         assert curve[-1]["psnr"] > curve[0]["psnr"] + 2, t["backend"]
         assert finite_positive(t["samples_per_s"])
+
+
+NO_TORCH = "import sys; sys.modules['torch'] = None; from clnerf.cli import main; sys.exit(main())"
+
+
+def test_bench_runs_without_torch(tmp_path):
+    """On a plain install (import torch fails): every clnerf figure, and the
+    torch columns say that torch is not installed and how to get it."""
+    done = subprocess.run([sys.executable, "-c", NO_TORCH, "bench", "--quick", "--quiet",
+                           "--sections", "kernels,training", "--train-seconds", "1",
+                           "--json", str(tmp_path / "bench.json"),
+                           "--markdown", str(tmp_path / "bench.md")],
+                          capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads((tmp_path / "bench.json").read_text())
+    assert "torch" not in report["host"]
+    assert {(k["stage"], k["direction"]) for k in report["kernels"]} == STAGES
+    assert all("torch_ratio" not in k and finite_positive(k["median_s"])
+               for k in report["kernels"])
+    assert {t["backend"] for t in report["training"]} == {"opencl"}
+    assert any("torch is not installed" in note and "pip install" in note
+               for note in report["notes"])
+    stage_rows = [line for line in (tmp_path / "bench.md").read_text().splitlines()
+                  if line.startswith("| rays |")]
+    assert stage_rows and all("torch not installed" in row for row in stage_rows)
 
 
 def test_markdown_plots_and_summary(quick):

@@ -8,8 +8,8 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from clnerf.run.checkpoint import load_checkpoint
 from clnerf.cli import main
+from clnerf.run.checkpoint import load_checkpoint
 
 FAST = ["--model", "tiny", "--batch-rays", "256", "--samples", "16", "--quiet"]
 

@@ -3,11 +3,10 @@
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
 
 from clnerf.oracle import ops, reference
 from clnerf.stages.composite import Composite
-
-from mutation import mutated_source
 
 # float32 tolerance (relative to the largest reference magnitude): each
 # sample's weight carries the rounding of exp, expm1 and a prefix sum of up to

@@ -586,9 +586,8 @@ def test_lego_at_downscale_8():
             "the lego scene is not present in /work/shared or ../shared (next to the repository)"
         )
     data = load_dataset(lego, downscale=8, progress=False)
-    assert data.split_rule == EVERY_8TH_HELD_OUT  # ../shared holds only transforms_train.json
-    assert data.train.num_views + data.test.num_views == 90
-    assert data.test.num_views == 12
+    assert data.split_rule == OWN_TEST_SPLIT  # the official test split, as published tables
+    assert (data.train.num_views, data.test.num_views) == (90, 200)
     assert data.train.images.shape[1:] == (100, 100, 3)
     np.testing.assert_allclose(data.train.intrinsics[:, :2], 138.888, rtol=1e-4)
     np.testing.assert_allclose(data.train.intrinsics[:, 2:], 50.0)

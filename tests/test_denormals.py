@@ -21,19 +21,18 @@ timings are reported, never asserted.
 import time
 
 import numpy as np
-import pytest
 import pyopencl as cl
+import pytest
 import torch
+from numerics import composite_exact, elementwise_rel_err, flush_floor, scaled_err
 
 from clnerf.oracle import reference
+from clnerf.runtime import FLUSH_DENORMALS, Runtime, read_kernel_source
 from clnerf.stages.adam import Adam
 from clnerf.stages.blocked import from_blocked, to_blocked
 from clnerf.stages.composite import Composite
 from clnerf.stages.field_head import FieldHead
 from clnerf.stages.mlp import DenseLayer
-from clnerf.runtime import FLUSH_DENORMALS, Runtime, read_kernel_source
-
-from numerics import composite_exact, elementwise_rel_err, flush_floor, scaled_err
 
 TINY32 = float(np.finfo(np.float32).tiny)
 TINY64 = float(np.finfo(np.float64).tiny)
@@ -288,9 +287,9 @@ def stage_cases(rt, rng):
                   lambda: layer.backward(dy, y, xb, w, n_mlp), lambda: layer.backward(dy_d, y, xb, w, n_mlp)))
     # Adam over 2^20 parameters
     n_adam = 1 << 20
-    p = rt.to_device(rng.normal(size=n_head).astype(f))
-    g = rt.to_device(rng.normal(size=n_head).astype(f))
-    g_d = rt.to_device((rng.normal(size=n_head) * 1e-39).astype(f))
+    p = rt.to_device(rng.normal(size=n_adam).astype(f))
+    g = rt.to_device(rng.normal(size=n_adam).astype(f))
+    g_d = rt.to_device((rng.normal(size=n_adam) * 1e-39).astype(f))
     adam, adam_d = Adam([(p, g)], rt), Adam([(rt.to_device(p.get()), g_d)], rt)
     cases.append(("Adam, gradients 1e-39", lambda: adam.step(1e-3), lambda: adam_d.step(1e-3)))
     return cases

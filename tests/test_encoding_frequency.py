@@ -16,12 +16,12 @@ roundings of partial sums: |error| <= (6 + 2L) eps * sum of the term bounds.
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
 
 from clnerf.oracle import ops
 from clnerf.oracle import reference as ref
 from clnerf.stages.blocked import from_blocked, to_blocked
 from clnerf.stages.encoding_frequency import FrequencyEncoding
-from mutation import mutated_source
 
 EPS32 = 2.0**-23
 CONFIGS = [  # (n_samples, n_dims, n_freqs, include_input)

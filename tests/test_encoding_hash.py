@@ -28,12 +28,16 @@ import numpy as np
 import pyopencl as cl
 import pytest
 import torch
+from mutation import mutated_source
 
 from clnerf.oracle import ops
 from clnerf.oracle import reference as ref
 from clnerf.stages.blocked import from_blocked, to_blocked
-from clnerf.stages.encoding_hash import HashEncoding, HashEncodingConfig, choose_accumulate
-from mutation import mutated_source
+from clnerf.stages.encoding_hash import (
+    HashEncoding,
+    HashEncodingConfig,
+    choose_accumulate,
+)
 
 EPS32 = 2.0**-23
 ACCUMULATE = ["serial", "atomic"]

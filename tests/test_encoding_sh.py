@@ -12,12 +12,12 @@ in magnitude on the unit sphere (the largest is 0.457 |y| 5 z^2): so
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
 
 from clnerf.oracle import ops
 from clnerf.oracle import reference as ref
 from clnerf.stages.blocked import from_blocked, to_blocked
 from clnerf.stages.encoding_sh import SphericalHarmonicsEncoding
-from mutation import mutated_source
 
 EPS32 = 2.0**-23
 AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])

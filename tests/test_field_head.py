@@ -3,14 +3,13 @@
 import numpy as np
 import pytest
 import torch
-
-from clnerf.oracle import reference
-from clnerf.stages.blocked import from_blocked, to_blocked
-from clnerf.stages.field_head import FieldHead
-from clnerf.runtime import real_name
-
 from mutation import mutated_source
 from numerics import elementwise_rel_err
+
+from clnerf.oracle import reference
+from clnerf.runtime import real_name
+from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.field_head import FieldHead
 
 DENSITIES = ["trunc_exp", "softplus", "relu"]
 F64_TOL = 1e-10

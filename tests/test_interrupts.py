@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clnerf.run import checkpoint
-from clnerf.run.checkpoint import load_checkpoint, save_checkpoint
 from clnerf.cli import INTERRUPTED, build_parser, main
 from clnerf.errors import DataError
+from clnerf.run import checkpoint
+from clnerf.run.checkpoint import load_checkpoint, save_checkpoint
 from clnerf.run.loop import RunOptions, drop_metrics_after, read_metrics
 
 REPO = Path(__file__).resolve().parent.parent
@@ -117,7 +117,8 @@ def logged_steps(out: Path) -> list[int]:
     """Steps of the training rows in metrics.jsonl so far (a line being
     written may be torn)."""
     rows = []
-    for line in (out / "metrics.jsonl").read_text().splitlines():
+    path = out / "metrics.jsonl"
+    for line in path.read_text().splitlines() if path.is_file() else []:
         try:
             rows.append(json.loads(line))
         except json.JSONDecodeError:

@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 import torch
-
-from clnerf.oracle import reference
-from clnerf.stages.loss import ColourLoss
-from clnerf.runtime import real_name
-
 from mutation import mutated_source
 from numerics import elementwise_rel_err
+
+from clnerf.oracle import reference
+from clnerf.runtime import real_name
+from clnerf.stages.loss import ColourLoss
 
 F64_TOL = 1e-10
 # float32, relative: dpred = l'(d) / n is two or three roundings of exact

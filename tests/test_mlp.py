@@ -24,12 +24,11 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
 
 from clnerf.oracle import ops, reference
 from clnerf.stages.blocked import from_blocked, to_blocked
 from clnerf.stages.mlp import ACTIVATIONS, MLP, DenseGrads, DenseLayer, MLPConfig
-
-from mutation import mutated_source
 
 F64_TOL = 1e-10
 KINK_MARGIN = 1e-4

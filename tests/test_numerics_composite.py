@@ -27,14 +27,14 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from numerics import composite_exact, flush_floor, scaled_err
 
 from clnerf.oracle import reference
 from clnerf.stages.blocked import from_blocked, to_blocked
 from clnerf.stages.composite import Composite
 from clnerf.stages.field_head import FieldHead
-
-from numerics import composite_exact, flush_floor, scaled_err
 
 EPS32 = float(np.finfo(np.float32).eps)
 TAU_VISIBLE = 88.0  # exp(-88) is about the smallest normal float32

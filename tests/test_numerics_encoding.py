@@ -22,7 +22,8 @@ float, times 2^L in the backward sum.
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from clnerf.oracle import reference as ref
 from clnerf.stages.blocked import from_blocked, to_blocked

@@ -23,12 +23,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
+from numerics import elementwise_rel_err, flush_floor, rel_err, scaled_err
 
 from clnerf.oracle import ops
 from clnerf.stages.adam import Adam
-
-from mutation import mutated_source
-from numerics import elementwise_rel_err, flush_floor, rel_err, scaled_err
 
 EPS32 = float(np.finfo(np.float32).eps)
 F64_TOL = 1e-10

@@ -13,16 +13,16 @@ that of the threshold.
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
 
-from clnerf.oracle import reference as ref
-from clnerf.stages.blocked import from_blocked
 from clnerf.data import load_dataset
+from clnerf.models.renderer import Renderer, SceneBounds
+from clnerf.oracle import reference as ref
+from clnerf.run.step import TrainConfig, Trainer
+from clnerf.stages.blocked import from_blocked
 from clnerf.stages.occupancy import OCCUPANCY_BLOCK, OccupancyGrid
 from clnerf.stages.rays import Rays
-from clnerf.models.renderer import Renderer, SceneBounds
 from clnerf.stages.sampling import PackedSamples, Sampler
-from clnerf.run.step import TrainConfig, Trainer
-from mutation import mutated_source
 
 PHILOX_STREAM_MARCH_JITTER = 3  # kernels/common.h
 PHILOX_STREAM_OCCUPANCY = 4

@@ -11,11 +11,11 @@ t = (lo - o) / d takes three roundings, so we allow 8 eps relative to |t|.
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
+from stats import uniform_chi2_pvalue
 
 from clnerf.oracle import reference as ref
 from clnerf.stages.rays import Rays
-from mutation import mutated_source
-from stats import uniform_chi2_pvalue
 
 EPS32 = 2.0**-23
 WIDTH, HEIGHT = 13, 7  # odd, so the centre pixel is centred exactly

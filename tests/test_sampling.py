@@ -12,11 +12,11 @@ scale).
 import numpy as np
 import pytest
 import torch
+from mutation import mutated_source
+from stats import uniform_chi2_pvalue
 
 from clnerf.oracle import reference as ref
 from clnerf.stages.sampling import SCAN_GROUP, PackedSamples, Sampler
-from mutation import mutated_source
-from stats import uniform_chi2_pvalue
 
 EPS32 = 2.0**-23
 BOX = (-2.0, -1.0, -0.5, 2.0, 3.0, 1.5)

@@ -4,13 +4,13 @@ NaN guard with the stage named and the last good checkpoint kept."""
 import numpy as np
 import pytest
 
-from clnerf.run.checkpoint import load_checkpoint
 from clnerf.data.cameras import look_at
 from clnerf.data.dataset import EVERY_8TH_HELD_OUT, Dataset, Split
 from clnerf.errors import NumericalError
 from clnerf.models.renderer import SceneBounds
-from clnerf.run.step import TrainConfig, Trainer
+from clnerf.run.checkpoint import load_checkpoint
 from clnerf.run.loop import Run, RunOptions
+from clnerf.run.step import TrainConfig, Trainer
 
 SIZE, FOCAL, VIEWS = 24, 30.0, 16
 

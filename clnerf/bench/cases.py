@@ -24,16 +24,15 @@ Backward timings are ``torch.autograd.grad`` through a graph recorded once.
 
 from __future__ import annotations
 
-import importlib.util
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
+from ..data.cameras import focal_from_angle, look_at
 from ..stages.adam import Adam
 from ..stages.blocked import BLOCK, from_blocked, n_blocks, to_blocked
 from ..stages.composite import Composite
-from ..data.cameras import focal_from_angle, look_at
 from ..stages.encoding_frequency import FrequencyEncoding
 from ..stages.field_head import FieldHead
 from ..stages.loss import ColourLoss
@@ -67,11 +66,6 @@ class Case:
     opencl: Callable  # (rt, numpy dtype) -> Prepared
     torch: Callable  # tensor_maker(...) -> compute(), which returns a list of tensors
     torch_impl: str  # what the torch side runs
-
-
-def has_module(name: str) -> bool:
-    """Whether this clnerf has the module clnerf.<name> (a stage still being written may not)."""
-    return importlib.util.find_spec(f"clnerf.{name}") is not None
 
 
 def nbytes(*arrays) -> int:
@@ -653,16 +647,12 @@ def adam_cases(config: MLPConfig, rng) -> list[Case]:
 def all_cases(n_rays: int, n_samples: int, mlp_widths, n_freqs: int,
               adam_config: MLPConfig, fused_mlp_widths=(), seed: int = 0) -> list[Case]:
     """Every stage at ``n_rays`` x ``n_samples`` (the per-sample stages run
-    over all ``n_rays * n_samples`` samples); the hash and spherical-harmonics
-    encodings where this clnerf has them."""
+    over all ``n_rays * n_samples`` samples)."""
     rng = np.random.default_rng(seed)
     n = n_rays * n_samples
     cases = rays_cases(n_rays, rng) + sampling_cases(n_rays, n_samples, rng)
-    cases += encoding_cases(n, n_freqs, rng)
-    if has_module("encoding_hash"):
-        cases += hash_encoding_cases(n, rng)
-    if has_module("encoding_sh"):
-        cases += sh_encoding_cases(n, rng)
+    cases += encoding_cases(n, n_freqs, rng) + hash_encoding_cases(n, rng)
+    cases += sh_encoding_cases(n, rng)
     for width in mlp_widths:
         cases += mlp_cases(n, width, rng)
     for width in fused_mlp_widths:

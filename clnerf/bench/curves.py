@@ -26,8 +26,8 @@ import numpy as np
 from ..metrics import psnr
 from ..models import MODELS
 from ..models.renderer import render_image
-from ..run.step import TrainConfig, Trainer, view_renderer
 from ..run.loop import scene_bounds
+from ..run.step import TrainConfig, Trainer, view_renderer
 from .profiling import fastest_torch_threads, time_host
 
 EVAL_CHUNK = 4096  # rays per evaluation batch
@@ -121,9 +121,8 @@ def training_entry(model: str, backend, dataset, config: TrainConfig, model_conf
 
 def training_comparison(rt, dataset, plan: TrainingPlan, with_torch: bool,
                         notes: list[str]) -> list[dict]:
-    """A ``training`` report entry per model and backend (see the module doc)."""
-    from .torch_models import TORCH_MODELS, TorchBackend
-
+    """A ``training`` report entry per model and backend (see the module doc);
+    without torch, the OpenCL ones only."""
     entries = []
     for model in sorted(MODELS):
         model_config = MODELS[model].config(**plan.model_overrides.get(model, {}))
@@ -133,6 +132,8 @@ def training_comparison(rt, dataset, plan: TrainingPlan, with_torch: bool,
                                       config, model_config, plan))
         if not with_torch:
             continue
+        from .torch_models import TORCH_MODELS, TorchBackend  # imports torch
+
         if model not in TORCH_MODELS:
             notes.append(f"training: no torch version of model {model!r} in "
                          "clnerf.bench.torch_models; its torch curve is missing")

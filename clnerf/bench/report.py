@@ -80,6 +80,7 @@ def markdown(report: dict) -> str:
         ceiling_rows.append([f"numpy float32 matmul {c['numpy_matmul_size']}^2",
                              f"{c['numpy_matmul_gflops']:.1f} GFLOP/s"])
     lines += _table(["ceiling", "rate"], ceiling_rows) + [""]
+    no_torch = "torch" not in report["host"]
     if report["kernels"]:
         lines += ["### Stages", "", "Device time per call (OpenCL profiling events), median "
                   "and min; rate from the median; x torch = torch time / clnerf time; error "
@@ -91,9 +92,8 @@ def markdown(report: dict) -> str:
                           (k["dtype"] + " " + k["build_options"]).strip(), k["size"],
                           k["median_s"] * 1e3, k["min_s"] * 1e3, _rate(k),
                           100 * k["fraction_of_peak"],
-                          k["torch_median_s"] * 1e3 if "torch_median_s" in k else None,
-                          k.get("torch_ratio"), _e(k.get("error")),
-                          _e(k.get("arithmetic_error"))] for k in report["kernels"]])
+                          *(_torch_columns(k) if not no_torch else [NO_TORCH] * 4)]
+                         for k in report["kernels"]])
         lines.append("")
     if report["work_precision"]:
         counts = sorted({p["samples_per_ray"] for e in report["work_precision"]
@@ -117,6 +117,15 @@ def markdown(report: dict) -> str:
                          for t in report["training"]])
         lines.append("")
     return "\n".join(lines)
+
+
+NO_TORCH = "torch not installed"  # in the torch-only cells of a report made without torch
+
+
+def _torch_columns(kernel: dict) -> list:
+    return [kernel["torch_median_s"] * 1e3 if "torch_median_s" in kernel else None,
+            kernel.get("torch_ratio"), _e(kernel.get("error")),
+            _e(kernel.get("arithmetic_error"))]
 
 
 def _rate(kernel: dict) -> str:

@@ -14,8 +14,8 @@ import numpy as np
 import pyopencl as cl
 
 from ..errors import ClnerfError
-from ..stages.mlp import MLPConfig
 from ..runtime import has_fp64
+from ..stages.mlp import MLPConfig
 from .cases import all_cases
 from .ceilings import measure_ceilings
 from .curves import TrainingPlan, training_comparison
@@ -102,6 +102,11 @@ def device_info(rt) -> dict:
             "profiling_timer_resolution_ns": d.profiling_timer_resolution}
 
 
+TORCH_MISSING = ("torch is not installed: no torch timings, errors or training curves (for "
+                 "them: pip install torch==2.13.0 --index-url "
+                 "https://download.pytorch.org/whl/cpu, or pip install 'clnerf[test]')")
+
+
 def torch_available() -> bool:
     return importlib.util.find_spec("torch") is not None
 
@@ -175,8 +180,7 @@ def run_device(device, config: BenchConfig, sections=SECTIONS, log=lambda messag
                      "taken against torch float64 on the host")
     with_torch = torch_available()
     if not with_torch:
-        notes.append("torch is not installed: no torch timings, errors or training curves "
-                     "(pip install torch)")
+        notes.append(TORCH_MISSING)
     report = {"schema": SCHEMA, "mode": config.mode,
               "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
               "config": dataclasses.asdict(config), "host": host_info(),

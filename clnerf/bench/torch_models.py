@@ -30,17 +30,17 @@ import ctypes
 import numpy as np
 import torch
 
+from ..models.ngp import NGPConfig
+from ..models.tiny import TinyConfig
 from ..oracle import reference
+from ..run.loop import scene_bounds
+from ..run.step import TrainConfig, adapted_batch_rays, march_step_size
 from ..stages.adam import ExponentialDecay
 from ..stages.encoding_hash import HashEncodingConfig
 from ..stages.encoding_sh import N_OUTPUTS as SH_FEATURES
 from ..stages.mlp import MLP, MLPConfig
-from ..models.ngp import NGPConfig
-from ..models.tiny import TinyConfig
 from ..stages.occupancy import DECAY, FRACTION, OPACITY_THRESHOLD, WARMUP_UPDATES
 from ..stages.sampling import box_to_unit_cube
-from ..run.step import TrainConfig, adapted_batch_rays, march_step_size
-from ..run.loop import scene_bounds
 from .cases import composite_dense
 from .curves import EVAL_CHUNK
 

@@ -3,8 +3,8 @@
 :func:`load_dataset` reads any supported format into one :class:`Dataset`
 (see :mod:`clnerf.data.dataset` for the conventions):
 
-- a folder with ``transforms_train.json`` (and ``_test``/``_val``):
-  Blender / NeRF-synthetic (:mod:`clnerf.data.blender`);
+- a folder with ``transforms_train.json`` (and ``_test``/``_val``), or with
+  a test split only: Blender / NeRF-synthetic (:mod:`clnerf.data.blender`);
 - a folder with ``transforms.json``, or that file: instant-ngp or nerfstudio
   (:mod:`clnerf.data.ngp`);
 - a ``.npz`` file: tiny-NeRF (:mod:`clnerf.data.npz`);
@@ -22,11 +22,18 @@ import numpy as np
 from ..errors import DataError, UsageError
 from .blender import TEST_FILES, TRAIN_FILE, is_blender_folder, load_blender
 from .builtin import load_builtin
-from .dataset import EVERY_8TH_HELD_OUT, OWN_TEST_SPLIT, Dataset, Split
+from .dataset import (
+    EVERY_8TH_HELD_OUT,
+    OWN_TEST_SPLIT,
+    SPLITS,
+    Dataset,
+    Downscale,
+    Split,
+)
 from .ngp import TRANSFORMS_FILE, load_ngp
 from .npz import load_npz
 
-__all__ = ["Dataset", "Split", "load_dataset", "OWN_TEST_SPLIT", "EVERY_8TH_HELD_OUT"]
+__all__ = ["Dataset", "Split", "SPLITS", "load_dataset", "OWN_TEST_SPLIT", "EVERY_8TH_HELD_OUT"]
 
 EXPECTED = (
     f"expected a Blender / NeRF-synthetic folder (with {TRAIN_FILE}), an instant-ngp / "
@@ -39,6 +46,8 @@ def load_dataset(
     downscale: int = 1,
     background=(1.0, 1.0, 1.0),
     *,
+    size: tuple[int, int] | None = None,
+    splits=SPLITS,
     allow_outside: bool = False,
     seed: int = 0,
     progress: bool = True,
@@ -52,50 +61,68 @@ def load_dataset(
             blocks (premultiplied, then composited) and intrinsics divided by
             K. K must divide the image size.
         background: RGB in [0, 1] that transparent pixels are composited onto.
+        size: (H, W) to downscale to instead of ``downscale``: the factor is
+            read off the images (it must be an integer).
+        splits: the splits to decode ("train", "test"); the others are None
+            and none of their images is read.
         allow_outside: accept image paths that leave the dataset folder
             (``..`` or absolute paths elsewhere).
         seed: placement and colours of the built-in scene.
         progress: show a progress bar while decoding many images.
 
     Raises:
-        UsageError: ``downscale`` or ``background`` out of range.
+        UsageError: ``downscale``, ``size``, ``splits`` or ``background`` out of range.
         DataError: the data cannot be used as given; the message names the
             file and field at fault.
     """
-    downscale = _checked_downscale(downscale)
+    scale = _checked_scale(downscale, size)
+    splits = _checked_splits(splits)
     background = _checked_background(background)
     if path is None:
-        return load_builtin(seed, downscale, background)
+        return load_builtin(seed, scale, background, splits)
     path = Path(path)
     if path.is_dir():
-        return _load_folder(path, downscale, background, allow_outside, progress)
+        return _load_folder(path, scale, background, allow_outside, progress, splits)
     if not path.exists():
         raise DataError(f"{path}: no such file or folder ({EXPECTED})")
     if path.suffix.lower() == ".npz":
-        return load_npz(path, downscale, background)
+        return load_npz(path, scale, background, splits)
     if path.name in (TRAIN_FILE, *TEST_FILES):
-        return load_blender(path.parent, downscale, background, allow_outside, progress)
+        return load_blender(path.parent, scale, background, allow_outside, progress, splits)
     if path.suffix.lower() == ".json":
-        return load_ngp(path, downscale, background, allow_outside, progress)
+        return load_ngp(path, scale, background, allow_outside, progress, splits)
     raise DataError(f"{path}: unknown kind of file: {EXPECTED}")
 
 
 def _load_folder(
-    folder: Path, downscale: int, background, allow_outside: bool, progress: bool
+    folder: Path, scale: Downscale, background, allow_outside: bool, progress: bool, splits
 ) -> Dataset:
     if is_blender_folder(folder):
-        return load_blender(folder, downscale, background, allow_outside, progress)
+        return load_blender(folder, scale, background, allow_outside, progress, splits)
     if (folder / TRANSFORMS_FILE).is_file():
-        return load_ngp(folder / TRANSFORMS_FILE, downscale, background, allow_outside, progress)
+        return load_ngp(folder / TRANSFORMS_FILE, scale, background, allow_outside, progress,
+                        splits)
     if not any(folder.iterdir()):
         raise DataError(f"{folder}: the folder is empty: {EXPECTED}")
     raise DataError(f"{folder}: no {TRAIN_FILE} or {TRANSFORMS_FILE} in this folder: {EXPECTED}")
 
 
-def _checked_downscale(downscale) -> int:
+def _checked_scale(downscale, size) -> Downscale:
     if isinstance(downscale, bool) or not isinstance(downscale, (int, np.integer)) or downscale < 1:
         raise UsageError(f"downscale must be a positive integer, got {downscale!r}")
-    return int(downscale)
+    if size is not None:
+        if (len(size) != 2 or not all(isinstance(v, (int, np.integer)) and v >= 1
+                                      for v in size)):
+            raise UsageError(f"size must be two positive integers (H, W), got {size!r}")
+        size = (int(size[0]), int(size[1]))
+    return Downscale(int(downscale), size)
+
+
+def _checked_splits(splits) -> tuple[str, ...]:
+    chosen = tuple(splits)
+    if not chosen or any(split not in SPLITS for split in chosen):
+        raise UsageError(f"splits must name some of {', '.join(SPLITS)}, got {splits!r}")
+    return chosen
 
 
 def _checked_background(background) -> np.ndarray:

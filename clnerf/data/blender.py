@@ -14,40 +14,51 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras import NERF_SYNTHETIC_FAR, NERF_SYNTHETIC_HALF_SIZE, NERF_SYNTHETIC_NEAR, cube
-from .dataset import EVERY_8TH_HELD_OUT, OWN_TEST_SPLIT, Dataset
-from .transforms import hold_out, load_train_test, read_frames, read_json
+from ..errors import DataError
+from .cameras import (
+    NERF_SYNTHETIC_FAR,
+    NERF_SYNTHETIC_HALF_SIZE,
+    NERF_SYNTHETIC_NEAR,
+    cube,
+)
+from .dataset import EVERY_8TH_HELD_OUT, OWN_TEST_SPLIT, Dataset, Downscale
+from .transforms import hold_out, load_splits, read_frames, read_json
 
 TRAIN_FILE = "transforms_train.json"
 TEST_FILES = ("transforms_test.json", "transforms_val.json")  # first found is the test split
 
 
 def is_blender_folder(folder: Path) -> bool:
-    """Whether ``folder`` holds a Blender / NeRF-synthetic dataset."""
-    return (folder / TRAIN_FILE).is_file()
+    """Whether ``folder`` holds a Blender / NeRF-synthetic dataset (or only
+    its test split)."""
+    return any((folder / name).is_file() for name in (TRAIN_FILE, *TEST_FILES))
 
 
 def load_blender(
-    folder: Path, downscale: int, background, allow_outside: bool, progress: bool
+    folder: Path, scale: Downscale, background, allow_outside: bool, progress: bool, splits
 ) -> Dataset:
-    """The Blender / NeRF-synthetic dataset in ``folder``."""
-    train = _frames(folder / TRAIN_FILE, allow_outside)
+    """The Blender / NeRF-synthetic dataset in ``folder``, its ``splits``
+    decoded (a folder holding only a test split can be evaluated on)."""
+    train_file = folder / TRAIN_FILE if (folder / TRAIN_FILE).is_file() else None
     test_file = next((folder / name for name in TEST_FILES if (folder / name).is_file()), None)
+    if train_file is None and "train" in splits:
+        raise DataError(
+            f"{folder}: no {TRAIN_FILE}: this folder holds only a test split "
+            f"({test_file.name}), which can be evaluated on but not trained on"
+        )
     if test_file is None:
-        train, test = hold_out(train, str(folder / TRAIN_FILE))
+        frames = hold_out(_frames(train_file, allow_outside), str(train_file))
         split_rule = EVERY_8TH_HELD_OUT
     else:
-        test = _frames(test_file, allow_outside)
+        frames = {"train": _frames(train_file, allow_outside) if "train" in splits else [],
+                  "test": _frames(test_file, allow_outside)}
         split_rule = OWN_TEST_SPLIT
-    train_split, test_split = load_train_test(
-        train, test, downscale, background, folder.name, progress
-    )
+    loaded = load_splits(frames, splits, scale, background, folder.name, progress)
     aabb_min, aabb_max = cube(np.zeros(3), NERF_SYNTHETIC_HALF_SIZE)
     return Dataset(
         name=folder.name,
         source=str(folder),
-        train=train_split,
-        test=test_split,
+        **loaded,
         split_rule=split_rule,
         aabb_min=aabb_min,
         aabb_max=aabb_max,

@@ -29,8 +29,15 @@ from typing import Callable
 import numpy as np
 
 from .cameras import cube, focal_from_angle, look_at, near_far_for_box
-from .dataset import EVERY_8TH_HELD_OUT, Dataset, Split, holdout_indices
-from .images import block_mean, check_downscale, composite
+from .dataset import (
+    EVERY_8TH_HELD_OUT,
+    SPLITS,
+    Dataset,
+    Downscale,
+    Split,
+    holdout_indices,
+)
+from .images import block_mean, composite
 
 NUM_VIEWS = 100
 IMAGE_SIZE = 100  # pixels, square
@@ -191,32 +198,35 @@ class Solid:
         return t
 
 
-def load_builtin(seed: int, downscale: int, background) -> Dataset:
+def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
     """The built-in scene for ``seed``: 100 views of 100x100 pixels (divided
-    by ``downscale``), composited onto ``background``."""
-    check_downscale(downscale, IMAGE_SIZE, IMAGE_SIZE, "the built-in scene")
+    by the downscale), composited onto ``background``; only the views of
+    ``splits`` are rendered."""
+    downscale = scale.factor_for(IMAGE_SIZE, IMAGE_SIZE, "the built-in scene")
     solids = still_life(np.random.default_rng(seed))
+    indices = holdout_indices(NUM_VIEWS, "the built-in scene")
+    rendered = np.sort(np.concatenate([indices[split] for split in SPLITS if split in splits]))
     poses = hemisphere_cameras(NUM_VIEWS, CAMERA_DISTANCE)
     focal = focal_from_angle(CAMERA_ANGLE, IMAGE_SIZE)
-    premultiplied, alpha = render(solids, poses, focal, IMAGE_SIZE, SUPERSAMPLING * downscale)
+    premultiplied, alpha = render(solids, poses[rendered], focal, IMAGE_SIZE,
+                                  SUPERSAMPLING * downscale)
     intrinsics = np.float32([focal, focal, IMAGE_SIZE / 2, IMAGE_SIZE / 2]) / downscale
     views = Split(
         images=np.stack(
             [composite(colour, cover, background) for colour, cover in zip(premultiplied, alpha)]
         ),
         alpha=alpha,
-        poses=poses,
-        intrinsics=np.tile(intrinsics, (NUM_VIEWS, 1)),
-        names=[f"view_{index:03d}" for index in range(NUM_VIEWS)],
+        poses=poses[rendered],
+        intrinsics=np.tile(intrinsics, (rendered.size, 1)),
+        names=[f"view_{index:03d}" for index in rendered],
     )
     aabb_min, aabb_max = cube(np.zeros(3), HALF_SIZE)
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
-    train, test = holdout_indices(NUM_VIEWS, "the built-in scene")
     return Dataset(
         name="builtin",
         source=f"built-in scene (seed {seed})",
-        train=views.select(train),
-        test=views.select(test),
+        **{split: views.select(np.searchsorted(rendered, indices[split]))
+           if split in splits else None for split in SPLITS},
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,
         aabb_max=aabb_max,

@@ -22,6 +22,7 @@ import numpy as np
 
 from ..errors import DataError
 
+SPLITS = ("train", "test")  # the splits of a Dataset, in the order loaders read them
 OWN_TEST_SPLIT = "own test split"
 EVERY_8TH_HELD_OUT = "every 8th view held out"
 HOLDOUT_STRIDE = 8
@@ -62,12 +63,17 @@ class Split:
 
 @dataclass
 class Dataset:
-    """A scene ready for training: its splits, its box and its camera range."""
+    """A scene ready for training: its splits, its box and its camera range.
+
+    A loader asked for some of the splits only (``load_dataset(...,
+    splits=("test",))``, as ``clnerf eval`` does) decodes no image of the
+    others: they are None.
+    """
 
     name: str  # e.g. "lego", "builtin"
     source: str  # the path it was loaded from, or "built-in scene (seed 0)"
-    train: Split
-    test: Split
+    train: Split | None
+    test: Split | None
     split_rule: str  # OWN_TEST_SPLIT or EVERY_8TH_HELD_OUT, for the training log
     aabb_min: np.ndarray  # float32 [3], scene box corner in world units
     aabb_max: np.ndarray  # float32 [3]
@@ -75,25 +81,68 @@ class Dataset:
     far: float  # nor farther than this
     background: np.ndarray  # float32 [3], the colour the images were composited onto
 
+    def split(self, name: str) -> Split:
+        """The split ``name`` ("train" or "test"); it must have been loaded."""
+        split = getattr(self, name) if name in SPLITS else None
+        if split is None:
+            raise ValueError(f"split {name!r} was not loaded (have: {self.loaded_splits})")
+        return split
+
+    @property
+    def loaded_splits(self) -> list[str]:
+        return [name for name in SPLITS if getattr(self, name) is not None]
+
     @property
     def height(self) -> int:
-        """H of every image, in both splits (the loaders check this)."""
-        return self.train.height
+        """H of every image, in every loaded split (the loaders check this)."""
+        return self.split(self.loaded_splits[0]).height
 
     @property
     def width(self) -> int:
-        """W of every image, in both splits."""
-        return self.train.width
+        """W of every image, in every loaded split."""
+        return self.split(self.loaded_splits[0]).width
 
 
-def holdout_indices(num_views: int, where: str) -> tuple[np.ndarray, np.ndarray]:
-    """Training and held-out view indices (int64 [M]) when a dataset has no
-    test split of its own: every 8th view (0, 8, 16, ...) is held out.
-    ``where`` names the data in the error raised for fewer than two views."""
+@dataclass(frozen=True)
+class Downscale:
+    """How a loader shrinks the images: area-averaged by ``factor``, or to
+    ``size`` (H, W), the factor then read off the images' own size (so that
+    data at any resolution can be evaluated at a model's)."""
+
+    factor: int = 1
+    size: tuple[int, int] | None = None
+
+    def factor_for(self, height: int, width: int, where: str) -> int:
+        """The factor for images of ``height`` x ``width`` pixels; DataError
+        naming ``where`` when it does not divide them (or does not reach
+        ``size``)."""
+        if self.size is None:
+            factor = self.factor
+        else:
+            target_h, target_w = self.size
+            factor = height // target_h if height % target_h == 0 else 0
+            if factor < 1 or width != factor * target_w:
+                raise DataError(
+                    f"{where}: images are {width}x{height} (W x H); no integer downscale "
+                    f"gives {target_w}x{target_h}"
+                )
+        if height % factor or width % factor:
+            raise DataError(
+                f"{where}: downscale {factor} does not divide the image size "
+                f"{width}x{height} (W x H)"
+            )
+        return factor
+
+
+def holdout_indices(num_views: int, where: str) -> dict[str, np.ndarray]:
+    """The view indices (int64 [M]) of each split when a dataset has no test
+    split of its own: every 8th view (0, 8, 16, ...) is held out for "test",
+    the rest is "train". ``where`` names the data in the error raised for
+    fewer than two views."""
     if num_views < 2:
         raise DataError(
             f"{where}: {num_views} view(s): at least 2 are needed to hold one out for testing"
         )
     index = np.arange(num_views)
     held_out = index % HOLDOUT_STRIDE == 0
-    return index[~held_out], index[held_out]
+    return {"train": index[~held_out], "test": index[held_out]}

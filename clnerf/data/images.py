@@ -11,9 +11,11 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
+from PIL import Image
 from tqdm import tqdm
 
 from ..errors import DataError
+from .dataset import Downscale
 
 PROGRESS_MIN_VIEWS = 16  # loads of fewer images show no progress bar
 MAX_DECODE_THREADS = 8
@@ -44,13 +46,14 @@ def read_image(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return colour, alpha
 
 
-def check_downscale(factor: int, height: int, width: int, where: str) -> None:
-    """Raise DataError unless ``factor`` divides both image sides."""
-    if height % factor or width % factor:
-        raise DataError(
-            f"{where}: downscale {factor} does not divide the image size "
-            f"{width}x{height} (W x H)"
-        )
+def image_size(path: Path) -> tuple[int, int]:
+    """(H, W) of the image file ``path``, read from its header (nothing is decoded)."""
+    try:
+        with Image.open(path) as image:
+            width, height = image.size
+    except Exception as exc:  # Pillow fails in many ways (OSError, SyntaxError, ...)
+        raise DataError(f"{path}: not a readable image ({exc})") from None
+    return height, width
 
 
 def block_mean(array: np.ndarray, factor: int) -> np.ndarray:
@@ -94,7 +97,7 @@ def load_view(path: Path, factor: int, background):
     alpha float32 [h, w] or None, full-resolution size (H, W))."""
     colour, alpha = read_image(path)
     height, width = colour.shape[:2]
-    check_downscale(factor, height, width, str(path))
+    Downscale(factor).factor_for(height, width, str(path))  # it divides this image too
     rgb, alpha = downscaled_view(colour, alpha, factor, background)
     return rgb, alpha, (height, width)
 

@@ -19,8 +19,16 @@ import numpy as np
 
 from ..errors import DataError
 from .cameras import box_from_cameras, cube, near_far_for_box
-from .dataset import EVERY_8TH_HELD_OUT, Dataset
-from .transforms import hold_out, load_train_test, number, positive_number, read_frames, read_json
+from .dataset import EVERY_8TH_HELD_OUT, Dataset, Downscale
+from .transforms import (
+    camera_arrays,
+    hold_out,
+    load_splits,
+    number,
+    positive_number,
+    read_frames,
+    read_json,
+)
 
 TRANSFORMS_FILE = "transforms.json"
 NGP_FIELDS = ("aabb_scale", "scale", "offset")
@@ -29,27 +37,25 @@ NGP_DEFAULT_OFFSET = (0.5, 0.5, 0.5)
 
 
 def load_ngp(
-    path: Path, downscale: int, background, allow_outside: bool, progress: bool
+    path: Path, scale: Downscale, background, allow_outside: bool, progress: bool, splits
 ) -> Dataset:
-    """The instant-ngp / nerfstudio dataset described by the file ``path``."""
+    """The instant-ngp / nerfstudio dataset described by the file ``path``,
+    its ``splits`` decoded."""
     document = read_json(path)
-    train, test = hold_out(read_frames(path, document, allow_outside), str(path))
+    every_frame = read_frames(path, document, allow_outside)
     name = path.parent.name
-    train_split, test_split = load_train_test(train, test, downscale, background, name, progress)
-    poses = np.concatenate([train_split.poses, test_split.poses])
+    loaded = load_splits(hold_out(every_frame, str(path)), splits, scale, background, name,
+                         progress)
+    poses, intrinsics, (height, width) = camera_arrays(every_frame)
     if any(field in document for field in NGP_FIELDS):
         aabb_min, aabb_max = ngp_box(path, document)
     else:
-        intrinsics = np.concatenate([train_split.intrinsics, test_split.intrinsics])
-        aabb_min, aabb_max = box_from_cameras(
-            poses, intrinsics, train_split.width, train_split.height, str(path)
-        )
+        aabb_min, aabb_max = box_from_cameras(poses, intrinsics, width, height, str(path))
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
     return Dataset(
         name=name,
         source=str(path),
-        train=train_split,
-        test=test_split,
+        **loaded,
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,
         aabb_max=aabb_max,

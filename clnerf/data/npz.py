@@ -17,22 +17,30 @@ import numpy as np
 
 from ..errors import DataError
 from .cameras import box_from_cameras, near_far_for_box
-from .dataset import EVERY_8TH_HELD_OUT, Dataset, Split, holdout_indices
-from .images import block_mean, check_downscale
+from .dataset import (
+    EVERY_8TH_HELD_OUT,
+    SPLITS,
+    Dataset,
+    Downscale,
+    Split,
+    holdout_indices,
+)
+from .images import block_mean
 from .transforms import pose_matrix, positive_number
 
 REQUIRED_ARRAYS = ("images", "poses", "focal")
 READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
-def load_npz(path: Path, downscale: int, background) -> Dataset:
-    """The tiny-NeRF dataset in the ``.npz`` file ``path``."""
+def load_npz(path: Path, scale: Downscale, background, splits) -> Dataset:
+    """The tiny-NeRF dataset in the ``.npz`` file ``path`` (every split is
+    in the one archive; those not in ``splits`` are None)."""
     arrays = _read_arrays(path)
     images = _colours(arrays["images"], f"{path}: images")
     num_views, height, width = images.shape[:3]
     poses = _poses(arrays["poses"], num_views, f"{path}: poses")
     focal = _focal(arrays["focal"], f"{path}: focal")
-    check_downscale(downscale, height, width, f"{path}: images")
+    downscale = scale.factor_for(height, width, f"{path}: images")
     intrinsics = np.float32([focal, focal, width / 2, height / 2]) / downscale
     views = Split(
         images=np.stack([block_mean(image, downscale) for image in images]),
@@ -45,12 +53,11 @@ def load_npz(path: Path, downscale: int, background) -> Dataset:
         poses, views.intrinsics, views.width, views.height, str(path)
     )
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
-    train, test = holdout_indices(num_views, str(path))
+    indices = holdout_indices(num_views, str(path))
     return Dataset(
         name=path.stem,
         source=str(path),
-        train=views.select(train),
-        test=views.select(test),
+        **{split: views.select(indices[split]) if split in splits else None for split in SPLITS},
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,
         aabb_max=aabb_max,

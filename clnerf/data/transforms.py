@@ -23,8 +23,8 @@ import numpy as np
 
 from ..errors import DataError
 from .cameras import focal_from_angle
-from .dataset import Split, holdout_indices
-from .images import load_views
+from .dataset import SPLITS, Downscale, Split, holdout_indices
+from .images import image_size, load_views
 
 POSITIVE_FIELDS = ("fl_x", "fl_y", "w", "h")
 ANGLE_FIELDS = ("camera_angle_x", "camera_angle_y")
@@ -69,7 +69,7 @@ def read_frames(path: Path, document: dict, allow_outside: bool) -> list[Frame]:
     """The frames of the transforms ``document`` read from ``path``, each
     with its image located and its pose and intrinsics fields checked."""
     _check_camera_model(path, document)
-    top_level = _camera_fields(document, f"{path}: ")
+    top_level = camera_fields(document, f"{path}: ")
     frames = document.get("frames")
     if frames is None:
         raise DataError(f"{path}: missing key 'frames' (expected a list of frames)")
@@ -83,28 +83,40 @@ def read_frames(path: Path, document: dict, allow_outside: bool) -> list[Frame]:
     ]
 
 
-def hold_out(frames: list[Frame], where: str) -> tuple[list[Frame], list[Frame]]:
-    """(training frames, test frames), every 8th frame held out for testing."""
-    train, test = holdout_indices(len(frames), where)
-    return [frames[i] for i in train], [frames[i] for i in test]
+def hold_out(frames: list[Frame], where: str) -> dict[str, list[Frame]]:
+    """The frames of each split, every 8th frame held out for "test"."""
+    return {name: [frames[i] for i in indices]
+            for name, indices in holdout_indices(len(frames), where).items()}
 
 
-def load_train_test(
-    train: list[Frame], test: list[Frame], factor: int, background, name: str, progress: bool
-) -> tuple[Split, Split]:
-    """The training and test splits of ``train`` and ``test`` frames (see
-    :func:`load_split`), checked to share one image size."""
-    train_split = load_split(train, factor, background, f"{name} train", progress)
-    test_split = load_split(test, factor, background, f"{name} test", progress)
-    train_size = (train_split.width, train_split.height)
-    test_size = (test_split.width, test_split.height)
-    if test_size != train_size:
-        raise DataError(
-            f"{test[0].image}: image is {test_size[0] * factor}x{test_size[1] * factor} but "
-            f"{train[0].image} is {train_size[0] * factor}x{train_size[1] * factor} (W x H): "
-            "all images must have one size"
-        )
-    return train_split, test_split
+def load_splits(
+    frames: dict[str, list[Frame]],
+    splits,
+    scale: Downscale,
+    background,
+    name: str,
+    progress: bool,
+) -> dict[str, Split | None]:
+    """The splits named in ``splits`` (see :func:`load_split`), None for the
+    others (their images are not read), checked to share one image size. The
+    downscale factor comes from the size of the first image."""
+    wanted = [split for split in SPLITS if split in splits]
+    first = frames[wanted[0]][0].image
+    factor = scale.factor_for(*image_size(first), str(first))
+    loaded = {
+        split: load_split(frames[split], factor, background, f"{name} {split}", progress)
+        if split in wanted else None
+        for split in SPLITS
+    }
+    sizes = {split: (loaded[split].width, loaded[split].height) for split in wanted}
+    for split in wanted[1:]:
+        if sizes[split] != sizes[wanted[0]]:
+            (w, h), (w0, h0) = sizes[split], sizes[wanted[0]]
+            raise DataError(
+                f"{frames[split][0].image}: image is {w * factor}x{h * factor} but {first} is "
+                f"{w0 * factor}x{h0 * factor} (W x H): all images must have one size"
+            )
+    return loaded
 
 
 def load_split(
@@ -125,18 +137,35 @@ def load_split(
     )
 
 
+def camera_arrays(frames: list[Frame]) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """Poses float32 [N, 4, 4] and full-resolution intrinsics float64 [N, 4]
+    of ``frames``, and the (H, W) they hold for, read from the first image's
+    header (no image is decoded)."""
+    height, width = image_size(frames[0].image)
+    intrinsics = np.array([intrinsics_of(frame, width, height) for frame in frames])
+    return np.stack([frame.pose for frame in frames]), intrinsics, (height, width)
+
+
 def intrinsics_of(frame: Frame, width: int, height: int) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) in pixels of ``frame``'s full-resolution image of
     size ``width`` x ``height``."""
-    camera = frame.camera
+    return intrinsics_from_fields(frame.camera, width, height, frame.where, str(frame.image))
+
+
+def intrinsics_from_fields(
+    camera: dict, width: int, height: int, where: str, image: str
+) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) in pixels from the checked intrinsics ``camera``
+    fields (:func:`camera_fields`) of an image ``image`` of ``width`` x
+    ``height`` pixels; DataError naming ``where`` when its w or h disagree."""
     for field, actual in (("w", width), ("h", height)):
         if field in camera and camera[field] != actual:
             raise DataError(
-                f"{frame.where}: {field} is {camera[field]:g} but {frame.image} is "
+                f"{where}: {field} is {camera[field]:g} but {image} is "
                 f"{width}x{height} (W x H)"
             )
     fx = _focal(camera, "x", width)
-    fy = _focal(camera, "y", height) if _has_focal(camera, "y") else fx
+    fy = _focal(camera, "y", height) if has_focal(camera, "y") else fx
     return fx, fy, camera.get("cx", 0.5 * width), camera.get("cy", 0.5 * height)
 
 
@@ -180,8 +209,8 @@ def _read_frame(path: Path, index: int, entry, top_level: dict, allow_outside: b
     file_path = entry["file_path"]
     if not isinstance(file_path, str) or not file_path:
         raise DataError(f"{where}.file_path: expected a file name, got {file_path!r}")
-    camera = {**top_level, **_camera_fields(entry, f"{where}.")}
-    if not _has_focal(camera, "x"):
+    camera = {**top_level, **camera_fields(entry, f"{where}.")}
+    if not has_focal(camera, "x"):
         raise DataError(f"{where}: no camera_angle_x or fl_x, at the top level or in the frame")
     return Frame(
         image=_image_path(path.parent, file_path, f"{where}.file_path", allow_outside),
@@ -192,7 +221,7 @@ def _read_frame(path: Path, index: int, entry, top_level: dict, allow_outside: b
     )
 
 
-def _camera_fields(entry: dict, prefix: str) -> dict[str, float]:
+def camera_fields(entry: dict, prefix: str) -> dict[str, float]:
     """The intrinsics fields present in ``entry``, each checked; ``prefix``
     + field name says where a bad one is."""
     fields = {}
@@ -216,7 +245,7 @@ def _angle(value, where: str) -> float:
     return angle
 
 
-def _has_focal(camera: dict, axis: str) -> bool:
+def has_focal(camera: dict, axis: str) -> bool:
     return f"fl_{axis}" in camera or f"camera_angle_{axis}" in camera
 
 

@@ -26,7 +26,6 @@ from ..stages.field_head import DENSITY_DEFINES, FieldHead
 from ..stages.mlp import MLP, MLPConfig
 from .checks import refuse_invalid
 
-
 # Training settings (clnerf.run.step.TrainConfig fields) this model learns
 # fastest with on 100x100 lego on two cores (the README has the figures).
 NGP_TRAINING = dict(batch_rays=2048, n_samples=32, lr=1e-2, lr_final=1e-3, decay_steps=2000,

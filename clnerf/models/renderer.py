@@ -65,6 +65,7 @@ class Renderer:
         self.composite = Composite(rt, dtype, **defines)
         self.dtype = self.composite.dtype
         self.n_evaluated = 0  # samples the field ran over in the last forward
+        self.samples_rendered = 0  # ... and in all forwards so far
         self._n_rays = -1
 
     def _ray_buffers(self, n_rays: int):
@@ -121,6 +122,7 @@ class Renderer:
             out=(self._points[0][:blocks], self._points[1][:blocks]))
         sigma, rgb = self.field.forward(positions, sample_directions, n)
         self.n_evaluated = n
+        self.samples_rendered += n
         self._saved = (sigma, rgb, samples.t_starts, samples.t_ends, samples.packed_info,
                        background)
         return self.composite.forward(*self._saved, out=self._outputs)
@@ -160,9 +162,15 @@ class Renderer:
         self.field.backward(dsigma, drgb, n)
 
 
-def chunked(n: int, chunk: int):
-    """(start, stop) pairs covering range(n) in pieces of at most chunk."""
-    return [(s, min(n, s + chunk)) for s in range(0, n, chunk)]
+def balanced_chunk(n: int, chunk: int) -> int:
+    """The batch size for rendering n rays in batches of at most about
+    ``chunk``: the fewest batches, of equal size rounded up to a multiple of
+    BLOCK (a view of 10k rays in two batches of 5008, not 8192 + a padded
+    8192). Every view of one size gets the same batch size, so the buffers
+    are reused."""
+    batches = -(-n // chunk)
+    per_batch = -(-n // batches)
+    return -(-per_batch // BLOCK) * BLOCK
 
 
 def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, width: int,
@@ -170,19 +178,23 @@ def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, widt
     """Render one view; returns host arrays color [H, W, 3], opacity and depth [H, W].
 
     cam_to_world: real [4, 4]; intrinsics: (fx, fy, cx, cy); background: real [3].
+    Rays go in batches of :func:`balanced_chunk` (the last one padded with
+    repeated pixels; each ray's result does not depend on its batch).
     """
     rt, dtype = renderer.rt, renderer.dtype
     poses = rt.to_device(np.asarray(cam_to_world, dtype)[None])
     intr = rt.to_device(np.asarray(intrinsics, dtype)[None])
     bg = rt.to_device(np.asarray(background, dtype))
     n = height * width
+    batch = balanced_chunk(n, chunk)
     color = np.empty((n, 3), dtype)
     opacity = np.empty(n, dtype)
     depth = np.empty(n, dtype)
-    for start, stop in chunked(n, chunk):
-        pixels = np.arange(start, start + chunk, dtype=np.int32) % n  # fixed batch size
-        o, d = renderer.rays.from_pixels(rt.to_device(np.zeros(chunk, np.int32)),
-                                         rt.to_device(pixels), poses, intr, width)
+    image_index = rt.to_device(np.zeros(batch, np.int32))
+    for start in range(0, n, batch):
+        stop = min(n, start + batch)
+        pixels = np.arange(start, start + batch, dtype=np.int32) % n  # fixed batch size
+        o, d = renderer.rays.from_pixels(image_index, rt.to_device(pixels), poses, intr, width)
         c, a, z = renderer.forward(o, d, bg)
         m = stop - start
         color[start:stop] = c.get()[:m]

@@ -20,7 +20,6 @@ from ..stages.field_head import DENSITY_DEFINES, RAW_FEATURES, FieldHead
 from ..stages.mlp import MLP, MLPConfig
 from .checks import refuse_invalid
 
-
 # Training settings (clnerf.run.step.TrainConfig fields) this model learns
 # fastest with on 100x100 lego on two cores (the README has the figures).
 TINY_TRAINING = dict(batch_rays=1024, n_samples=64, lr=5e-3, lr_final=5e-4,

@@ -7,7 +7,6 @@ torch autograd, gradients. Sections follow the stages in kernels/.
 
 import torch
 
-
 # -- compositing (kernels/composite.cl) ---------------------------------------
 
 

@@ -1,13 +1,22 @@
-"""Checkpoints: one ``.npz`` holding everything a run needs to resume.
+"""Checkpoints: one ``.npz`` holding everything a render needs and a run
+needs to resume.
 
 Layout (all plain arrays, loaded with ``allow_pickle=False``)::
 
-    format        str   "clnerf-checkpoint"
-    version       int   CHECKPOINT_VERSION
-    run           str   JSON: train config, model config, scene, progress
-    param/NNN     real  the field's parameters, in ``field.parameters()`` order
+    format        str    "clnerf-checkpoint"
+    version       int    CHECKPOINT_VERSION
+    run           str    JSON: train config, model config, scene, progress
+                         (step, adapted rays per step, ...: clnerf.run.record)
+    param/NNN     real   the field's parameters, in ``field.parameters()`` order
     adam_m/NNN, adam_v/NNN   Adam's moments, same order
     adam_step     int
+    grid/density  real [G^3]              the occupancy grid (models with one):
+    grid/bitfield uint32 [ceil(G^3/32)]   its densities, occupied cells and
+    grid/updates  int                     the number of updates so far
+
+The random draws of a step (pixels, sample jitter, grid cells) are keyed by
+(seed, step), so the step is the whole RNG position: a resumed run draws
+what the uninterrupted one would have.
 
 Writes are atomic (:func:`atomic_file`): a temporary file in the same folder
 is written, flushed, fsynced and renamed over the old checkpoint, so a kill
@@ -35,8 +44,9 @@ import numpy as np
 from ..errors import DataError
 
 FORMAT = "clnerf-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 1: no occupancy grid, no adapted batch size
 NUMBERED = ("param", "adam_m", "adam_v")  # prefixes of the per-parameter arrays
+GRID = "grid/"  # prefix of the occupancy grid's arrays
 READ_ERRORS = (OSError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
@@ -61,7 +71,7 @@ def atomic_file(path):
     _fsync_folder(path.parent)
 
 
-def save_checkpoint(path, run: dict, params: list, adam_state: dict):
+def save_checkpoint(path, run: dict, params: list, adam_state: dict, grid_state: dict | None = None):
     """Write a checkpoint atomically.
 
     Args:
@@ -69,12 +79,15 @@ def save_checkpoint(path, run: dict, params: list, adam_state: dict):
         run: JSON-able dict (configs, scene description, step, seconds).
         params: host arrays of the parameters.
         adam_state: ``Adam.state_dict()``.
+        grid_state: ``OccupancyGrid.state()``, or None for a model without a grid.
     """
     arrays = {"format": np.array(FORMAT), "version": np.array(CHECKPOINT_VERSION),
               "run": np.array(json.dumps(run)), "adam_step": np.array(adam_state["step"])}
     for prefix, group in zip(NUMBERED, (params, adam_state["m"], adam_state["v"])):
         for k, a in enumerate(group):
             arrays[f"{prefix}/{k:03d}"] = a
+    if grid_state is not None:
+        arrays.update({GRID + key: np.asarray(value) for key, value in grid_state.items()})
     with atomic_file(path) as f:
         np.savez(f, **arrays)
 
@@ -94,7 +107,8 @@ def load_checkpoint(path) -> dict:
     """Read and check a checkpoint (a file, or a run folder holding
     ``checkpoint.npz``).
 
-    Returns ``{"run": dict, "params": [ndarray], "adam": {"step", "m", "v"}}``.
+    Returns ``{"run": dict, "params": [ndarray], "adam": {"step", "m", "v"},
+    "grid": {"density", "bitfield", "updates"} or None}``.
 
     Raises:
         DataError: missing, not a clnerf checkpoint, another version, corrupt,
@@ -112,14 +126,17 @@ def load_checkpoint(path) -> dict:
                         "not a clnerf checkpoint")
     version = _scalar(arrays, "version", "iu")
     if version != CHECKPOINT_VERSION:
+        older = (" (version 1 kept no occupancy grid, so its renders were worse than the run; "
+                 "train again)" if version == 1 else "")
         raise DataError(f"{path}: field 'version' is {version}, this clnerf reads checkpoint "
-                        f"version {CHECKPOINT_VERSION}: written by another version of clnerf")
+                        f"version {CHECKPOINT_VERSION}: written by another version of clnerf"
+                        f"{older}")
     adam_step = _scalar(arrays, "adam_step", "iu")
     if adam_step is None or adam_step < 0:
         raise DataError(f"{path}: field 'adam_step' is missing or not an integer >= 0")
     params, m, v = (_numbered(arrays, prefix, path) for prefix in NUMBERED)
     return {"run": _run_record(arrays, path), "params": params,
-            "adam": {"step": adam_step, "m": m, "v": v}}
+            "adam": {"step": adam_step, "m": m, "v": v}, "grid": _grid(arrays, path)}
 
 
 def _read_arrays(path: Path) -> dict:
@@ -159,6 +176,55 @@ def _run_record(arrays: dict, path: Path) -> dict:
     if not isinstance(run, dict):
         raise DataError(f"{path}: field 'run' is missing or not a JSON object")
     return run
+
+
+def _grid(arrays: dict, path: Path) -> dict | None:
+    """The occupancy grid's arrays, None when the checkpoint has none;
+    DataError for a partial or malformed grid."""
+    keys = {"density": "f", "bitfield": "u", "updates": "iu"}
+    present = [key for key in keys if GRID + key in arrays]
+    if not present:
+        return None
+    if len(present) != len(keys):
+        missing = sorted(set(keys) - set(present))
+        raise DataError(f"{path}: the occupancy grid lacks {', '.join(GRID + k for k in missing)}")
+    grid = {key: arrays[GRID + key] for key in keys}
+    for key, kinds in keys.items():
+        if grid[key].dtype.kind not in kinds or (key == "updates") != (grid[key].shape == ()):
+            raise DataError(f"{path}: array '{GRID + key}' is {grid[key].dtype} "
+                            f"{list(grid[key].shape)}: damaged or from another version")
+    density = grid["density"]
+    if not np.isfinite(density).all() or (density < 0).any():
+        raise DataError(f"{path}: array '{GRID}density' holds negative or non-finite values")
+    grid["updates"] = int(grid["updates"])
+    return grid
+
+
+def restore_parameters(field, arrays: list, source):
+    """Copy host arrays into the field's parameter buffers, checking shapes."""
+    params = [p for p, _ in field.parameters()]
+    if len(arrays) != len(params):
+        raise DataError(f"{source}: holds {len(arrays)} parameter arrays, the model "
+                        f"has {len(params)}: from another model or version")
+    for k, (array, param) in enumerate(zip(arrays, params)):
+        if tuple(array.shape) != tuple(param.shape):
+            raise DataError(f"{source}: param/{k:03d} has shape {tuple(array.shape)}, "
+                            f"the model expects {tuple(param.shape)}")
+        param.set(np.ascontiguousarray(array, dtype=param.dtype))
+
+
+def restore_grid(grid, state: dict | None, source):
+    """Load a checkpoint's grid ``state`` into ``grid`` (an OccupancyGrid or
+    None), checking that the two agree."""
+    if (grid is None) != (state is None):
+        has, lacks = ("an occupancy grid", "none") if state is not None else ("none", "one")
+        raise DataError(f"{source}: the checkpoint holds {has} but its model has {lacks}")
+    if grid is None:
+        return
+    try:
+        grid.load_state(state["density"], state["bitfield"], state["updates"])
+    except ValueError as exc:
+        raise DataError(f"{source}: {exc}") from None
 
 
 def _numbered(arrays: dict, prefix: str, path: Path) -> list:

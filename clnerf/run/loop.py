@@ -2,38 +2,55 @@
 checkpoints, renders and the PSNR-against-time plot.
 
 Training time counts only the steps (evaluation, checkpoints and renders are
-excluded). Held-out PSNR is measured at fixed training times
-(5, 10, 20, 30, 60, 120, 180, 300 s, then every 5 minutes, and at the end), so a curve of quality against time comes out of
-every run. SIGINT and SIGTERM stop the loop after the current step; the run
-is then saved as at a normal end.
+excluded). Held-out PSNR is measured at fixed training times (5, 10, 20, 30,
+60, 120, 180, 300 s, then every 5 minutes) and at the end, so a curve of
+quality against time comes out of every run. The final evaluation scores
+every held-out view (or every k-th: ``RunOptions.eval_views_every``). The
+ones along the way score the first views of the
+split's spread order (:func:`clnerf.run.evaluation.spread_order`), as many
+as keep all of them within EVAL_SHARE of the training time so far: cheap at
+any resolution, a large image's early evaluations are skipped (and logged
+as skipped) rather than allowed to dominate a run.
+
+Checkpoints go by the wall clock, which is what a killed run loses: the first
+one within ``checkpoint_every_s`` of the first training step, then every
+``checkpoint_every_s``, and before each evaluation (which does not change the
+model), so that the checkpoint is never more than ``checkpoint_every_s``
+behind the run. SIGINT and SIGTERM stop the loop after the current step; the
+run is then saved as at a normal end.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import signal
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import imageio.v3 as iio
 import numpy as np
 from tqdm import tqdm
 
-from .checkpoint import atomic_file, load_checkpoint, save_checkpoint
-from ..errors import DataError, NumericalError
-from ..metrics import psnr, psnr_from_mse, ssim
-from ..models.renderer import SceneBounds, render_image
-from .record import check_run_record, model_config_from, train_config_from
+from ..errors import NumericalError
+from ..metrics import psnr_from_mse
+from ..models.renderer import SceneBounds
+from ..outputs.camera_paths import orbit_camera
+from .checkpoint import atomic_file, save_checkpoint
+from .evaluation import evaluate_views, spread_order
 from .step import TrainConfig, Trainer, view_renderer
 
-EVAL_CHUNK = 8192  # rays per evaluation batch
 # Training seconds of the held-out evaluations: round times that runs of any
 # length share (so curves compare), then every EVAL_EVERY_S.
 EVAL_TIMES_S = (5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 180.0, 300.0)
 EVAL_EVERY_S = 300.0
 FIRST_EVAL_S = EVAL_TIMES_S[0]
+EVAL_SHARE = 0.25  # evaluations before the final one: at most this share of the training time
+# A first guess of a render's cost before any has been timed: rendering a
+# sample (forward only, no jitter) costs about this share of a training
+# sample (forward, backward, Adam).
+RENDER_COST_SHARE = 0.5
 
 
 def next_eval_time(seconds: float) -> float:
@@ -50,8 +67,9 @@ class RunOptions:
 
     minutes: float | None = None  # training wall time budget
     steps: int | None = None  # or a step budget (whichever ends first)
-    checkpoint_every_s: float = 30.0  # training seconds between checkpoints
+    checkpoint_every_s: float = 30.0  # wall-clock seconds between checkpoints
     log_every: int = 10  # steps between metrics.jsonl training rows
+    eval_views_every: int = 1  # evaluate every k-th held-out view (1: all of them)
     progress: bool = True  # show a progress bar
 
 
@@ -76,8 +94,16 @@ class Run:
         self.data_info = data_info
         self.train_seconds = 0.0
         self.next_eval_s = FIRST_EVAL_S
+        self.saved_step = -1  # the step of the last checkpoint written by this process
+        self.eval_seconds = 0.0  # wall time of this process's evaluations before the final one
+        self.seconds_per_sample = None  # of rendering, measured by the last evaluation
         if resume is not None:
-            self._restore(resume)
+            self.trainer.restore(resume)
+            run = resume["run"]
+            self.train_seconds = float(run["train_seconds"])
+            self.next_eval_s = float(run["next_eval_s"])
+            self.saved_step = self.trainer.step_count
+            drop_metrics_after(self.out / "metrics.jsonl", self.trainer.step_count)
 
     # -- state --------------------------------------------------------------
     def run_record(self) -> dict:
@@ -90,87 +116,104 @@ class Run:
                           "background": [float(v) for v in self.dataset.background],
                           "height": self.dataset.height, "width": self.dataset.width,
                           "camera": orbit_camera(self.dataset.train)},
-                "step": self.trainer.step_count, "train_seconds": self.train_seconds,
+                **self.trainer.progress(), "train_seconds": self.train_seconds,
                 "next_eval_s": self.next_eval_s}
 
     def save(self):
         """Checkpoint the run, unless a parameter went non-finite (a NaN can
         hide from the loss behind a ReLU): then raise, keeping the last good
         checkpoint."""
-        params = [p.get() for p, _ in self.trainer.field.parameters()]
-        for k, p in enumerate(params):
+        state = self.trainer.state_arrays()
+        for k, p in enumerate(state["params"]):
             if not np.isfinite(p).all():
                 raise NumericalError(
                     f"training diverged by step {self.trainer.step_count}: parameter {k} holds "
                     f"non-finite values; the last good checkpoint is "
                     f"{self.out / 'checkpoint.npz'}")
-        save_checkpoint(self.out / "checkpoint.npz", self.run_record(), params,
-                        self.trainer.optimizer.state_dict())
-
-    def _restore(self, checkpoint: dict):
-        load_parameters(self.trainer.field, checkpoint["params"], checkpoint["path"])
-        try:
-            self.trainer.optimizer.load_state_dict(checkpoint["adam"])
-        except ValueError as exc:
-            raise DataError(f"{checkpoint['path']}: optimizer state does not fit: {exc}")
-        run = checkpoint["run"]
-        self.trainer.step_count = int(run["step"])
-        self.train_seconds = float(run["train_seconds"])
-        self.next_eval_s = float(run.get("next_eval_s", FIRST_EVAL_S))
-        drop_metrics_after(self.out / "metrics.jsonl", self.trainer.step_count)
+        save_checkpoint(self.out / "checkpoint.npz", self.run_record(), **state)
+        self.saved_step = self.trainer.step_count
 
     # -- logging ------------------------------------------------------------
     def log(self, row: dict):
         with open(self.out / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
 
-    def evaluate(self, write_renders: bool = False) -> dict:
-        """Held-out PSNR (and SSIM) over the test split; renders if asked."""
-        test = self.dataset.test
-        scores, ssims = [], []
-        for v in range(test.num_views):
-            image = render_image(self.eval_renderer, test.poses[v], test.intrinsics[v],
-                                 test.height, test.width, self.dataset.background,
-                                 EVAL_CHUNK)["color"]
-            scores.append(psnr(image, test.images[v]))
-            ssims.append(ssim(image, test.images[v]))
-            if write_renders:
-                save_side_by_side(self.out / "renders" / f"{v:03d}_{Path(test.names[v]).stem}.png",
-                                  image, test.images[v])
-        return {"psnr": float(np.mean(scores)), "ssim": float(np.mean(ssims)),
-                "views": [round(s, 3) for s in scores]}
-
-    def _eval_row(self, write_renders=False) -> dict:
-        result = self.evaluate(write_renders)
+    def evaluate(self, views, write_renders: bool = False, progress: bool = False) -> dict:
+        """Score the held-out ``views`` (indices into the test split) and log
+        the row; renders if asked."""
+        result = evaluate_views(self.eval_renderer, self.dataset.test, views,
+                                self.dataset.background, progress=progress,
+                                renders=self.out / "renders" if write_renders else None)
         row = {"kind": "eval", "step": self.trainer.step_count,
                "seconds": round(self.train_seconds, 3), **result}
         self.log(row)
         return row
 
+    def views_within_budget(self, session_train_s: float) -> int:
+        """How many views of the spread order an evaluation along the way
+        may score: as many as keep this process's evaluations within
+        EVAL_SHARE of its training time, judged from the last evaluation's
+        rendering speed (before the first one, from the training speed)."""
+        if self.seconds_per_sample is None:
+            trainer = self.trainer
+            seconds_per_training_sample = session_train_s / max(trainer.samples_seen, 1)
+            per_sample = RENDER_COST_SHARE * seconds_per_training_sample
+            per_view = self.dataset.test.height * self.dataset.test.width * trainer.samples_per_ray
+        else:
+            per_sample, per_view = self.seconds_per_sample, self._samples_per_view
+        allowance = EVAL_SHARE * session_train_s - self.eval_seconds
+        return int(np.clip(allowance // max(per_sample * per_view, 1e-9), 0,
+                           self.dataset.test.num_views))
+
+    def evaluate_along_the_way(self, session_train_s: float, bar, progress: bool):
+        """An evaluation before the end, within the budget (or a logged skip)."""
+        n = min(self.views_within_budget(session_train_s), len(self.eval_order))
+        if n == 0:
+            self.log({"kind": "eval_skipped", "step": self.trainer.step_count,
+                      "seconds": round(self.train_seconds, 3),
+                      "reason": f"one view is over the budget of {EVAL_SHARE:.0%} of the "
+                                "training time"})
+            return
+        before = self.eval_renderer.samples_rendered
+        row = self.evaluate(self.eval_order[:n])
+        rendered = self.eval_renderer.samples_rendered - before
+        self.eval_seconds += row["eval_seconds"]
+        if rendered > 0:
+            self.seconds_per_sample = row["eval_seconds"] / rendered
+            self._samples_per_view = rendered / n
+        if progress:
+            bar.write(f"step {row['step']}  {row['seconds']:.1f} s  held-out PSNR "
+                      f"{row['psnr']:.2f} dB ({row['n_views']} of {row['of']} views)")
+
     # -- the loop -----------------------------------------------------------
     def train(self, options: RunOptions) -> dict:
-        """Train until the budget is spent or a signal arrives; then evaluate,
-        render, plot and save. Returns the final evaluation row."""
+        """Train until the budget is spent or a signal arrives; then save,
+        evaluate every held-out view, render, plot. Returns the final
+        evaluation row."""
         budget_s = options.minutes * 60.0 if options.minutes is not None else float("inf")
-        max_steps = options.steps if options.steps is not None else None
+        max_steps = options.steps
         trainer = self.trainer
-        last_checkpoint = self.train_seconds
         bar = tqdm(total=max_steps if max_steps is not None else round(budget_s),
                    initial=trainer.step_count if max_steps is not None else 0,
                    unit="step" if max_steps is not None else "s", disable=not options.progress,
                    dynamic_ncols=True, leave=False)
         start_seconds = self.train_seconds
+        last_save = None  # wall clock of the last checkpoint (or of the first step)
+        test_views = np.arange(0, self.dataset.test.num_views, options.eval_views_every)
+        self.eval_order = test_views[spread_order(test_views.size)]
+
         def budget_spent() -> bool:
             return (self.train_seconds >= budget_s
                     or (max_steps is not None and trainer.step_count >= max_steps))
 
         with stop_on_signals() as stopped:
             while not stopped() and not budget_spent():
-                t0 = time.perf_counter()
+                t0 = time.monotonic()
+                last_save = t0 if last_save is None else last_save
                 trainer.step()
                 loss, mse = trainer.last_loss()  # waits for the step
-                self.train_seconds += time.perf_counter() - t0
-                if not np.isfinite(loss):
+                self.train_seconds += time.monotonic() - t0
+                if not math.isfinite(loss):
                     raise NumericalError(
                         f"training diverged at step {trainer.step_count}: loss {loss}; first "
                         f"non-finite stage: {trainer.diagnose()}. The last good checkpoint "
@@ -188,17 +231,18 @@ class Run:
                 bar.update(1 if max_steps is not None else
                            round(self.train_seconds - start_seconds) - bar.n)
                 if self.train_seconds >= self.next_eval_s and not budget_spent():
-                    row = self._eval_row()
-                    if options.progress:
-                        bar.write(f"step {row['step']}  {row['seconds']:.1f} s  "
-                                  f"held-out PSNR {row['psnr']:.2f} dB")
+                    self.save()  # the evaluation does not change the model
+                    last_save = time.monotonic()
+                    self.evaluate_along_the_way(self.train_seconds - start_seconds, bar,
+                                                options.progress)
                     self.next_eval_s = next_eval_time(self.train_seconds)
-                if self.train_seconds - last_checkpoint >= options.checkpoint_every_s:
+                if time.monotonic() - last_save >= options.checkpoint_every_s:
                     self.save()
-                    last_checkpoint = self.train_seconds
+                    last_save = time.monotonic()
         bar.close()
-        self.save()
-        final = self._eval_row(write_renders=True)
+        if self.saved_step != trainer.step_count:
+            self.save()
+        final = self.evaluate(test_views, write_renders=True, progress=options.progress)
         final["interrupted"] = bool(stopped())
         # network samples (forward, backward and Adam) per second of this session
         final["samples_per_s"] = trainer.samples_seen / max(self.train_seconds - start_seconds,
@@ -224,29 +268,6 @@ def stop_on_signals():
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-
-
-def load_parameters(field, arrays: list, source):
-    """Copy host arrays into the field's parameter buffers, checking shapes."""
-    params = [p for p, _ in field.parameters()]
-    if len(arrays) != len(params):
-        raise DataError(f"{source}: holds {len(arrays)} parameter arrays, the model "
-                        f"has {len(params)}: from another model or version")
-    for k, (array, param) in enumerate(zip(arrays, params)):
-        if tuple(array.shape) != tuple(param.shape):
-            raise DataError(f"{source}: param/{k:03d} has shape {tuple(array.shape)}, "
-                            f"the model expects {tuple(param.shape)}")
-        param.set(np.ascontiguousarray(array, dtype=param.dtype))
-
-
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    return (np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def save_side_by_side(path: Path, prediction: np.ndarray, truth: np.ndarray):
-    """PNG with the prediction on the left and the ground truth on the right."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, to_uint8(np.concatenate([prediction, truth], axis=1)))
 
 
 def read_metrics(path) -> list[dict]:
@@ -284,12 +305,18 @@ def plot_psnr_vs_time(metrics_path, png_path, title: str):
 
     rows = read_metrics(metrics_path)
     train = [(r["seconds"], r["psnr"]) for r in rows if r["kind"] == "train"]
-    held = [(r["seconds"], r["psnr"]) for r in rows if r["kind"] == "eval"]
+    held = [r for r in rows if r["kind"] == "eval"]
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
     if train:
         ax.plot(*zip(*train), color="0.6", lw=1, label="training batch")
     if held:
-        ax.plot(*zip(*held), "o-", color="C0", label="held-out views")
+        ax.plot([r["seconds"] for r in held], [r["psnr"] for r in held], "-", color="C0")
+        for complete, label, face in ((False, "held-out views (a spread subset)", "white"),
+                                      (True, f"all {held[-1]['of']} held-out views", "C0")):
+            points = [(r["seconds"], r["psnr"]) for r in held
+                      if (r["n_views"] == r["of"]) == complete]
+            if points:
+                ax.plot(*zip(*points), "o", color="C0", markerfacecolor=face, label=label)
     ax.set_xlabel("training wall time (s)")
     ax.set_ylabel("PSNR (dB)")
     ax.set_title(title)
@@ -298,61 +325,3 @@ def plot_psnr_vs_time(metrics_path, png_path, title: str):
     fig.tight_layout()
     fig.savefig(png_path)
     plt.close(fig)
-
-
-def read_run_checkpoint(path) -> dict:
-    """load_checkpoint plus the path, for messages, its run record checked."""
-    checkpoint = load_checkpoint(path)
-    checkpoint["path"] = str(path)
-    check_run_record(checkpoint["run"], path)
-    return checkpoint
-
-
-def orbit_camera(train) -> dict:
-    """Where the training cameras stand, for orbit renders: the world up
-    (mean camera up axis), the centre they look around, radius, elevation
-    and the intrinsics of the first view."""
-    from ..data.cameras import focus_point
-
-    up = train.poses[:, :3, 1].mean(0)
-    up = up / np.linalg.norm(up)
-    eyes = train.poses[:, :3, 3].astype(np.float64)
-    centre = focus_point(train.poses)
-    centre = eyes.mean(0) if centre is None else centre
-    offsets = eyes - centre
-    radius = float(np.linalg.norm(offsets, axis=1).mean())
-    elevation = float(np.degrees(np.arcsin(np.clip(offsets @ up / np.linalg.norm(offsets, axis=1),
-                                                   -1, 1)).mean()))
-    return {"up": up.tolist(), "centre": list(map(float, centre)), "radius": radius,
-            "elevation_deg": elevation, "intrinsics": train.intrinsics[0].tolist(),
-            "height": train.height, "width": train.width}
-
-
-def orbit_poses(camera: dict, n_views: int) -> np.ndarray:
-    """n_views camera-to-world poses float32 [n, 4, 4] on a circle around the
-    scene at the training cameras' mean radius and elevation."""
-    from ..data.cameras import look_at
-
-    up = np.asarray(camera["up"])
-    e1 = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
-    el = np.radians(camera["elevation_deg"])
-    az = np.linspace(0, 2 * np.pi, n_views, endpoint=False)
-    directions = (np.cos(el) * (np.cos(az)[:, None] * e1 + np.sin(az)[:, None] * e2)
-                  + np.sin(el) * up)
-    eyes = np.asarray(camera["centre"]) + camera["radius"] * directions
-    return look_at(eyes, np.asarray(camera["centre"]), up)
-
-
-def field_from_checkpoint(rt, checkpoint: dict):
-    """(field, TrainConfig, run record) rebuilt from a checkpoint."""
-    from ..models import MODELS
-
-    run, source = checkpoint["run"], checkpoint["path"]
-    config = train_config_from(run, source)
-    model_config = model_config_from(run, config, source)
-    field_cls = MODELS[config.model].field
-    field = field_cls(rt, np.dtype(config.dtype), model_config, seed=config.seed)
-    load_parameters(field, checkpoint["params"], source)
-    return field, config, run

@@ -20,8 +20,8 @@ import types
 import typing
 
 from ..errors import DataError
-from ..stages.loss import LOSS_DEFINES
 from ..models import MODELS
+from ..stages.loss import LOSS_DEFINES
 from .step import TrainConfig
 
 DTYPES = ("float32", "float64")
@@ -136,7 +136,8 @@ SCENE_RULES = {"aabb": vector(6, FINITE), "near": NON_NEGATIVE, "far": POSITIVE,
                "background": COLOUR, "height": integer(1), "width": integer(1),
                "camera": fields(CAMERA_RULES)}
 DATA_RULES = {"path": optional(text), "downscale": integer(1), "background": COLOUR}
-PROGRESS_RULES = {"step": integer(0), "train_seconds": NON_NEGATIVE, "next_eval_s": POSITIVE}
+PROGRESS_RULES = {"step": integer(0), "train_seconds": NON_NEGATIVE, "next_eval_s": POSITIVE,
+                  "batch_rays": integer(1), "samples_per_ray": NON_NEGATIVE}
 
 
 def check_run_record(run, source) -> None:

@@ -13,10 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..stages.adam import Adam, ExponentialDecay
-from ..stages.loss import ColourLoss
+from ..errors import DataError
 from ..models import MODELS
 from ..models.renderer import Renderer, SceneBounds
+from ..stages.adam import Adam, ExponentialDecay
+from ..stages.loss import ColourLoss
+from .checkpoint import restore_grid, restore_parameters
 
 
 @dataclass
@@ -131,6 +133,36 @@ class Trainer:
         if self.grid is not None and cfg.target_samples:
             self._adapt_batch()
 
+    def progress(self) -> dict:
+        """What resuming needs beyond the arrays (JSON-able): the step (which
+        also keys every random draw), the adapted rays per step and the
+        running mean of samples per ray that adapts them."""
+        return {"step": self.step_count, "batch_rays": self.batch_rays,
+                "samples_per_ray": self.samples_per_ray}
+
+    def state_arrays(self) -> dict:
+        """Host copies of the parameters, Adam's state and the occupancy
+        grid's (None without one), as :func:`save_checkpoint` takes them."""
+        return {"params": [p.get() for p, _ in self.field.parameters()],
+                "adam_state": self.optimizer.state_dict(),
+                "grid_state": None if self.grid is None else self.grid.state()}
+
+    def restore(self, checkpoint: dict):
+        """Continue from a checkpoint (:func:`clnerf.run.saved.read_run_checkpoint`)
+        exactly where it was taken: the next step is the one the run would
+        have taken next."""
+        source, run = checkpoint["path"], checkpoint["run"]
+        restore_parameters(self.field, checkpoint["params"], source)
+        try:
+            self.optimizer.load_state_dict(checkpoint["adam"])
+        except ValueError as exc:
+            raise DataError(f"{source}: optimizer state does not fit: {exc}") from None
+        restore_grid(self.grid, checkpoint["grid"], source)
+        self.step_count = int(run["step"])
+        self.samples_per_ray = float(run["samples_per_ray"])
+        if run["batch_rays"] != self.batch_rays:
+            self._allocate(int(run["batch_rays"]))
+
     def diagnose(self) -> str:
         """Name the first stage of the last step whose output is not finite.
 
@@ -172,16 +204,11 @@ def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: fl
 RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views
 
 
-def view_renderer(rt, field, bounds: SceneBounds, config: TrainConfig, grid=None) -> Renderer:
-    """A renderer for whole views: through the training grid (or, given none,
-    a grid rebuilt from the field, for a loaded checkpoint), with early ray
-    termination (colour error below RENDER_TRANSMITTANCE_STOP)."""
-    dtype = np.dtype(config.dtype)
-    if grid is None:
-        grid = make_grid(rt, dtype, bounds, config)
-        for _ in range(grid.warmup_updates if grid is not None else 0):
-            grid.update(field, 0)
-    return Renderer(rt, dtype, field, bounds, config.n_samples, grid,
+def view_renderer(rt, field, bounds: SceneBounds, config: TrainConfig, grid) -> Renderer:
+    """A renderer for whole views through the field's occupancy grid (None
+    for a model without one), with early ray termination (colour error below
+    RENDER_TRANSMITTANCE_STOP)."""
+    return Renderer(rt, np.dtype(config.dtype), field, bounds, config.n_samples, grid,
                     transmittance_stop=RENDER_TRANSMITTANCE_STOP)
 
 

@@ -142,6 +142,30 @@ class OccupancyGrid(Stage):
         self._rebuild_bitfield()
         self.updates += 1
 
+    def state(self) -> dict:
+        """What a checkpoint keeps of the grid, as host arrays: ``density``
+        real [G^3], ``bitfield`` uint32 [ceil(G^3 / 32)] and ``updates`` (an
+        int: the next update is a warm-up one while it is below
+        ``warmup_updates``). The coarse level and the threshold are derived."""
+        return {"density": self.density.get(), "bitfield": self.bitfield.get(),
+                "updates": self.updates}
+
+    def load_state(self, density: np.ndarray, bitfield: np.ndarray, updates: int):
+        """Restore what :meth:`state` gave (ValueError naming the array that
+        does not fit this grid) and rebuild the coarse level."""
+        for name, array, shape, kind in (("density", density, self.density.shape, "f"),
+                                         ("bitfield", bitfield, self.bitfield.shape, "u")):
+            if array.shape != shape or array.dtype.kind != kind:
+                raise ValueError(f"grid {name} is {array.dtype} {list(array.shape)}, this "
+                                 f"grid's is {self.density.dtype if kind == 'f' else 'uint32'} "
+                                 f"{list(shape)}")
+        if not np.isfinite(density).all() or (density < 0).any():
+            raise ValueError("grid density holds negative or non-finite values")
+        self.density.set(np.ascontiguousarray(density, self.dtype))
+        self.bitfield.set(np.ascontiguousarray(bitfield, np.uint32))
+        self.updates = int(updates)
+        self._rebuild_blocks()
+
     def set_occupancy(self, occupied):
         """Mark the cells occupied by a host array (bool [G^3] in the flat cell
         order, or [G, G, G] indexed (i, j, k)) and rebuild the coarse level;

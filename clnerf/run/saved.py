@@ -1,0 +1,72 @@
+"""A run read back from its checkpoint: the trained field with its occupancy
+grid, for ``clnerf eval``, ``render`` and ``--resume``.
+
+What a render needs is all in the checkpoint (parameters, grid densities and
+bitfield, the scene record), so a loaded model renders the pixels the run
+rendered.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..models import MODELS
+from ..models.renderer import Renderer, SceneBounds
+from .checkpoint import load_checkpoint, restore_grid, restore_parameters
+from .record import check_run_record, model_config_from, train_config_from
+from .step import TrainConfig, make_grid, view_renderer
+
+
+def read_run_checkpoint(path) -> dict:
+    """:func:`load_checkpoint` of a checkpoint file or a run folder, with
+    ``"path"`` (for messages) added and its run record checked."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "checkpoint.npz"
+    checkpoint = load_checkpoint(path)
+    checkpoint["path"] = str(path)
+    check_run_record(checkpoint["run"], path)
+    return checkpoint
+
+
+@dataclass
+class SavedModel:
+    """A trained field and its grid, rebuilt on a device from a checkpoint."""
+
+    path: str  # the checkpoint file
+    run: dict  # its run record (clnerf.run.record), checked
+    config: TrainConfig
+    field: object  # the model's field, parameters loaded
+    grid: object | None  # its occupancy grid as trained, None for a model without one
+    bounds: SceneBounds
+
+    @property
+    def scene(self) -> dict:
+        return self.run["scene"]
+
+    @property
+    def background(self) -> np.ndarray:
+        return np.asarray(self.scene["background"], np.float32)
+
+    def renderer(self) -> Renderer:
+        """The view renderer the run evaluated with."""
+        return view_renderer(self.field.rt, self.field, self.bounds, self.config, self.grid)
+
+
+def load_saved_model(rt, path) -> SavedModel:
+    """The model saved in ``path`` (a checkpoint or a run folder), on ``rt``."""
+    checkpoint = read_run_checkpoint(path)
+    run, source = checkpoint["run"], checkpoint["path"]
+    config = train_config_from(run, source)
+    model_config = model_config_from(run, config, source)
+    dtype = np.dtype(config.dtype)
+    field = MODELS[config.model].field(rt, dtype, model_config, seed=config.seed)
+    restore_parameters(field, checkpoint["params"], source)
+    scene = run["scene"]
+    bounds = SceneBounds(tuple(scene["aabb"]), scene["near"], scene["far"])
+    grid = make_grid(rt, dtype, bounds, config)
+    restore_grid(grid, checkpoint["grid"], source)
+    return SavedModel(source, run, config, field, grid, bounds)
