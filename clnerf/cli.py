@@ -28,8 +28,9 @@ exit status:
 RUN_FILES = ("checkpoint.npz", "metrics.jsonl", "psnr_vs_time.png", "config.json")
 RUN_SETTINGS = {  # train options that a run keeps for good (by dest), with their flags
     "model": "--model", "batch_rays": "--batch-rays", "n_samples": "--samples", "lr": "--lr",
-    "seed": "--seed", "downscale": "--downscale", "background": "--background"}
-CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed")  # those TrainConfig overrides
+    "seed": "--seed", "scene": "--scene", "downscale": "--downscale",
+    "background": "--background"}
+CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed", "scene")  # those TrainConfig overrides
 NEW_RUN_DEFAULTS = {"model": "ngp", "downscale": 1, "background": (1.0, 1.0, 1.0)}
 RUNS_FOLDER = "runs"  # where a run without --out goes: runs/<data name>[-k]
 VIDEO_WRITERS = {".gif": (), ".mp4": ("av", "imageio_ffmpeg")}  # suffix: modules, any of
@@ -115,14 +116,18 @@ def background_colour(text: str) -> tuple:
 
 def cmd_train(args) -> int:
     """Train a radiance field; see `clnerf train --help`."""
-    from .data import load_dataset
-    from .run.loop import Run, RunOptions
+    from .data import SPLITS, load_dataset
+    from .run.defaults import with_data_defaults
+    from .run.loop import Run, RunOptions, scene_bounds
     from .run.record import train_config_from
     from .run.saved import read_run_checkpoint
     from .run.step import TrainConfig
     from .runtime import Runtime
 
     given = {dest: getattr(args, dest) for dest in RUN_SETTINGS if getattr(args, dest) is not None}
+    if args.resume and (args.config or args.print_config):
+        raise UsageError("--resume continues a run with its own settings: --config and "
+                         "--print-config are for new runs (its config.json holds them)")
     log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     resume = None
     if args.resume:
@@ -136,18 +141,23 @@ def cmd_train(args) -> int:
         data_path = args.data or data["path"]
         out = Path(args.out or args.resume)
     else:
-        settings = {**NEW_RUN_DEFAULTS, **given}
-        config = TrainConfig.for_model(settings["model"], **{
-            dest: settings[dest] for dest in CONFIG_SETTINGS if dest in settings})
-        data_path = args.data
+        overrides, settings, data_path = new_run_settings(args, given)
+        config = TrainConfig.for_model(settings["model"], **overrides)
         out = Path(args.out) if args.out else None
     new_folder = resume is None or out.resolve() != Path(args.resume).resolve()
     if new_folder and out is not None:  # before the data is read: a mistake shows at once
         _refuse_existing_run(out, args.force)
     downscale, background = settings["downscale"], settings["background"]
     dataset = load_dataset(data_path, downscale, background,
+                           splits=("train",) if args.print_config else SPLITS,
                            allow_outside=args.allow_outside, seed=config.seed,
                            progress=not args.quiet)
+    if resume is None:
+        config = with_data_defaults(config, overrides, dataset.train,
+                                    scene_bounds(dataset, config))
+    if args.print_config:
+        print(json.dumps(printed_config(config, settings, data_path), indent=2))
+        return 0
     if out is None:
         out = fresh_run_folder(Path(RUNS_FOLDER) / dataset.name)
         log(f"clnerf: no --out given: writing a new run folder, {out}")
@@ -163,6 +173,14 @@ def cmd_train(args) -> int:
         f"{dataset.height}x{dataset.width}")
     log(f"clnerf: model {config.model} on {rt.device.name.strip()}, writing {out}")
     run = Run(rt, dataset, config, out, data_info, resume)
+    log(f"clnerf: scene {scene_description(run.bounds, config.scene)}")
+    if config.grid_resolution:
+        model = run.trainer.model_config
+        log(f"clnerf: resolution: finest hash level {getattr(model, 'max_resolution', '-')}, "
+            f"2^{getattr(model, 'log2_table_size', '-')} table rows, "
+            f"{config.grid_resolution}^3 occupancy grid, march step = box diagonal / "
+            f"{config.march_steps_per_diagonal} (from the pixel footprint unless set; "
+            "--print-config shows every setting)")
     (out / "config.json").write_text(json.dumps(run.run_record(), indent=2) + "\n")
     minutes, steps = args.minutes, args.steps
     if minutes is None and steps is None:
@@ -178,6 +196,52 @@ def cmd_train(args) -> int:
                       "test_views": final["n_views"],
                       "interrupted": final["interrupted"], "out": str(out)}))
     return INTERRUPTED if final["interrupted"] else 0
+
+
+def new_run_settings(args, given: dict):
+    """(TrainConfig overrides, data settings, data path) of a new run: those
+    of --config FILE, then the options given (over the model's own training
+    settings and those derived from the data: clnerf.run.defaults)."""
+    from .data.transforms import read_json
+    from .run.record import checked_model_config, config_file_settings
+
+    from_file = {"train_config": {}, "data": {}}
+    if args.config:
+        from_file = config_file_settings(read_json(Path(args.config)), args.config)
+    file_train, file_data = from_file["train_config"], from_file["data"]
+    file_data = {**file_data, **({"background": tuple(file_data["background"])}
+                                 if "background" in file_data else {})}
+    settings = {**NEW_RUN_DEFAULTS, **{k: v for k, v in file_data.items() if k != "path"},
+                **({"model": file_train["model"]} if "model" in file_train else {}), **given}
+    overrides = {**{k: v for k, v in file_train.items() if k != "model"},
+                 **{dest: given[dest] for dest in CONFIG_SETTINGS if dest in given}}
+    checked_model_config(settings["model"], overrides.get("model_config", {}),
+                         args.config or "the options")
+    return overrides, settings, args.data if args.data is not None else file_data.get("path")
+
+
+def printed_config(config, settings: dict, data_path) -> dict:
+    """What --print-config shows: a config file that repeats the run."""
+    import dataclasses
+
+    from .models import MODELS
+
+    model_config = MODELS[config.model].config(**config.model_config)
+    return {"train_config": dataclasses.asdict(config),
+            "model_config": dataclasses.asdict(model_config),
+            "data": {"path": None if data_path is None else str(Path(data_path).resolve()),
+                     "downscale": settings["downscale"],
+                     "background": list(settings["background"])}}
+
+
+def scene_description(bounds, chosen: str) -> str:
+    """One line on how the scene is bounded, and why."""
+    box = ", ".join(f"{v:.3g}" for v in bounds.aabb)
+    how = ("unbounded: the box [" + box + "] is its foreground, contracted beyond it, rays to "
+           f"{bounds.far:.3g}" if bounds.contraction else f"bounded by the box [{box}]")
+    why = "from the data" if chosen == "auto" else "--scene " + chosen
+    other = "bounded" if bounds.contraction else "unbounded"
+    return f"{how} ({why}; --scene {other} to change)"
 
 
 def fresh_run_folder(base: Path) -> Path:
@@ -315,6 +379,16 @@ def build_parser() -> argparse.ArgumentParser:
                        help="samples per ray")
     train.add_argument("--lr", type=positive_float, help="initial learning rate")
     train.add_argument("--seed", type=seed_value, help="default 0")
+    train.add_argument("--scene", choices=["auto", "bounded", "unbounded"],
+                       help="bounded: the scene lies in its box; unbounded: a real capture whose "
+                            "background goes on beyond it (contracted); default auto: from the "
+                            "data")
+    train.add_argument("--config", metavar="FILE.json",
+                       help="set any training or model setting from a JSON file (keys "
+                            "train_config, model_config, data; a run folder's config.json "
+                            "repeats that run); options given on the command line win")
+    train.add_argument("--print-config", action="store_true",
+                       help="print the settings a new run would use (a --config file) and exit")
     train.add_argument("--resume", metavar="DIR",
                        help="continue the run in DIR with its own settings; --steps and "
                             "--minutes count from the run's start")

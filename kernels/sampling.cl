@@ -15,6 +15,11 @@
  * The scan kernels run with local size SCAN_GROUP (a build define).
  */
 
+/* Contraction of a * b + c into an fma is off in this file, so that the
+ * samples are IEEE arithmetic operation by operation and a host reference
+ * can repeat them exactly (the march's candidates and cells included). */
+#pragma OPENCL FP_CONTRACT OFF
+
 /* Inclusive prefix sum of value over the work-group (Hillis-Steele in local
  * memory, log2(SCAN_GROUP) steps). Every work-item of the group must call it;
  * the caller puts a barrier between two calls on the same scratch. */
@@ -101,14 +106,21 @@ __kernel void stratified_counts(const int n_rays, const int n_samples,
 /* Edge k of the n intervals that tile [near, far], in units of the stratum
  * width w = (far - near) / n: edge 0 is near, edge n is far, and inner edge k
  * sits at near + (k + offset) w with offset in [-1/2, 1/2) (0 without
- * jitter, which gives the uniform midpoint grid). */
+ * jitter, which gives the uniform midpoint grid). With SCENE_CONTRACTION the strata
+ * are uniform in disparity instead, 1/t = (1 - s) / near + s / far with
+ * s = (k + offset) / n, as the contracted space is uniform far away. */
 inline real interval_edge(int k, int n, real near, real far, real offset)
 {
     if (k == 0)
         return near;
     if (k == n)
         return far;
+#ifdef SCENE_CONTRACTION
+    const real s = (offset + (real)k) / (real)n;
+    return (real)1 / (((real)1 - s) / near + s / far);  /* two positive terms: no cancellation */
+#else
     return near + ((real)k + offset) * ((far - near) / (real)n);
+#endif
 }
 
 /* Jitter offset of inner edge k of a ray: uniform in [-1/2, 1/2), from the
@@ -156,8 +168,31 @@ __kernel void stratified_samples(const int n_rays, const int n_samples,
         t_ends[s - 1] = edge;
 }
 
-/* Sample positions at interval midpoints, mapped by the box to [-1, 1]:
- *   x_s = (o_r + d_r (t_start_s + t_end_s) / 2 - centre) * scale,
+/* ---- scene contraction (built with -DSCENE_CONTRACTION) ------------------------
+ *
+ * For scenes without bounds (a real capture's background), world points
+ * are first mapped so that the foreground box becomes [-1, 1]^3,
+ * y = (x - centre) * scale, then contracted into [-2, 2]^3 by the L-inf
+ * contraction of mip-NeRF 360 / nerfacto and halved:
+ *   field(y) = y / 2                              for |y|_inf <= 1,
+ *   field(y) = (2 - 1 / |y|_inf) y / |y|_inf / 2   beyond,
+ * so the field and the occupancy grid cover all of space in [-1, 1]^3, the
+ * foreground at full resolution in [-1/2, 1/2]^3, and the region beyond it
+ * with a resolution falling as 1 / |y|^2 (a shell at distance r covers
+ * 1/(2r^2) of a field unit per scene unit). Without SCENE_CONTRACTION, field(y) = y. */
+inline real3 field_coordinates(real3 x, real3 centre, real3 scale)
+{
+    const real3 y = (x - centre) * scale;
+#ifdef SCENE_CONTRACTION
+    const real n = fmax(fmax(fabs(y.x), fabs(y.y)), fabs(y.z));
+    return (n <= 1 ? y : ((real)2 - (real)1 / n) * (y / n)) * (real)0.5;
+#else
+    return y;
+#endif
+}
+
+/* Sample positions at interval midpoints in field coordinates (above):
+ *   x_s = field_coordinates(o_r + d_r (t_start_s + t_end_s) / 2),
  * (centre = 0, scale = 1 for world coordinates) and directions d_s = d_r,
  * for s < total[0]; zeros for the rest of the n_padded blocked slots.
  * t_starts, t_ends: real [S]; ray_indices: int32 [S]; origins, directions:
@@ -180,7 +215,7 @@ __kernel void sample_points(const int n_padded, __global const int* total,
         const int ray = ray_indices[s];
         const real t = (t_starts[s] + t_ends[s]) * (real)0.5;
         d = vload3(ray, directions);
-        x = (vload3(ray, origins) + d * t - centre) * scale;
+        x = field_coordinates(vload3(ray, origins) + d * t, centre, scale);
     }
     positions[BLOCKED_INDEX(s, 0, 3)] = x.x;
     positions[BLOCKED_INDEX(s, 1, 3)] = x.y;
@@ -206,10 +241,10 @@ __kernel void sample_points(const int n_padded, __global const int* total,
  * that no rounding in t_exit can skip a candidate the cell test would keep:
  * the kept samples are exactly those of testing every k.
  *
- * Contraction of a * b + c into an fma is off here, so the march is IEEE
- * arithmetic operation by operation and a host reference can repeat it
- * exactly (the candidates' t and cells included). */
-#pragma OPENCL FP_CONTRACT OFF
+ * With SCENE_CONTRACTION the grid covers field coordinates (all of space,
+ * see field_coordinates) and the steps grow beyond the foreground
+ * (contracted_step): the march above the bounded one.
+ */
 
 /* The grid and the march step, as the kernels receive them. */
 typedef struct {
@@ -217,6 +252,8 @@ typedef struct {
     real3 block_size;              /* OCCUPANCY_BLOCK (max - min) / G */
     int resolution, block_resolution;
     real step, inv_step;
+    real3 centre, scale;           /* field coordinates (SCENE_CONTRACTION) */
+    real far_step;                 /* the step at |y| = 1 beyond it (SCENE_CONTRACTION) */
 } March;
 
 /* A ray with what finding a block's exit needs: 1 / d (+inf where d = 0) and
@@ -253,10 +290,52 @@ inline int skip_empty_block(int k, int3 block, const Ray* ray, real t0, real t_f
     return max(k + 1, (int)first_past - 1);
 }
 
-/* March one ray (see above) and return the number of samples kept, at most
- * max_kept; when `write`, sample j goes to slot start + j of t_starts,
- * t_ends (real [C]) and ray_indices (int32 [C]). A candidate in the empty
- * block just jumped from (the margin) steps on without a new jump. */
+/* A kept sample [t_start, t_end] of ray `index` goes to `slot` of t_starts,
+ * t_ends (real [C]) and ray_indices (int32 [C]) when `write` (the counting
+ * pass only counts). */
+inline void keep_sample(int index, real t_start, real t_end, const bool write, int slot,
+                        __global real* t_starts, __global real* t_ends,
+                        __global int* ray_indices)
+{
+    if (write) {
+        t_starts[slot] = t_start;
+        t_ends[slot] = t_end;
+        ray_indices[slot] = index;
+    }
+}
+
+#ifdef SCENE_CONTRACTION
+/* The step of a candidate starting at scene point y (the foreground box at
+ * [-1, 1]^3): `step` inside the foreground, and beyond it n^2 far_step,
+ * n = |y|_inf, growing as the contraction shrinks space, so that a step
+ * moves the contracted point by about the same amount everywhere (the
+ * contraction's radial derivative is 1 / (2 n^2)): uniform in contracted
+ * space, which far away is uniform in disparity 1 / t. From the box's edge
+ * to infinity a ray takes a bounded number of candidates, about
+ * 1 / (2 scale far_step). */
+inline real contracted_step(real3 y, const March* m)
+{
+    const real n = fmax(fmax(fabs(y.x), fabs(y.y)), fabs(y.z));
+    return n > 1 ? fmax(m->step, n * n * m->far_step) : m->step;
+}
+#endif
+
+/* March one ray and return the number of samples kept, at most max_kept;
+ * when `write`, sample j goes to slot start + j of t_starts, t_ends (real
+ * [C]) and ray_indices (int32 [C]).
+ *
+ * Bounded: candidate k is [t0 + k step, t0 + (k + 1) step], kept when the
+ * grid cell of its midpoint is occupied; empty coarse blocks are jumped
+ * (see above), and a candidate in the empty block just jumped from (the
+ * margin) steps on without a new jump.
+ *
+ * Contracted: candidate k + 1 starts where candidate k ends, t_(k+1) = t_k +
+ * contracted_step(y(t_k)), from t_0 = t0, and is kept when the grid cell of
+ * its midpoint's field coordinates is occupied:
+ *   cell = clamp(floor((field(m) + 1) G / 2), 0, G - 1).
+ * Every candidate is tested (the grid's coarse blocks, boxes in field
+ * coordinates, are curved in world space). Both take candidates while they
+ * end by t_far. */
 inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kept,
                      const March* m, __global const uint* cells,
                      __global const uint* blocks, const bool write, int start,
@@ -264,6 +343,23 @@ inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kep
                      __global int* ray_indices)
 {
     int kept = 0;
+#ifdef SCENE_CONTRACTION
+    const real half_cells = (real)m->resolution * (real)0.5;
+    for (real t_start = t0; kept < max_kept;) {
+        const real3 y = (ray->o + ray->d * t_start - m->centre) * m->scale;
+        const real t_end = t_start + contracted_step(y, m);
+        if (!(t_end <= t_far))
+            break;
+        const real t_mid = (t_start + t_end) * (real)0.5;
+        const real3 f = field_coordinates(ray->o + ray->d * t_mid, m->centre, m->scale);
+        const real3 q = clamp(floor((f + (real)1) * half_cells), (real)0,
+                              (real)(m->resolution - 1));
+        if (occupancy_bit(cells, occupancy_cell_index(convert_int3(q), m->resolution)))
+            keep_sample(index, t_start, t_end, write, start + kept++, t_starts, t_ends,
+                        ray_indices);
+        t_start = t_end;
+    }
+#else
     int3 skipped = (int3)(-1);
     for (int k = 0; kept < max_kept;) {
         const real t_start = t0 + (real)k * m->step;
@@ -280,28 +376,33 @@ inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kep
             k = skip_empty_block(k, block, ray, t0, t_far, m);
             continue;
         }
-        if (occupancy_bit(cells, occupancy_cell_index(cell, m->resolution))) {
-            if (write) {
-                t_starts[start + kept] = t_start;
-                t_ends[start + kept] = t_end;
-                ray_indices[start + kept] = index;
-            }
-            ++kept;
-        }
+        if (occupancy_bit(cells, occupancy_cell_index(cell, m->resolution)))
+            keep_sample(index, t_start, t_end, write, start + kept++, t_starts, t_ends,
+                        ray_indices);
         ++k;
     }
+#endif
     return kept;
 }
 
-/* Where ray r's march starts: t_near + offset step (see above). */
-inline real march_start(int ray, real t_near, real step, int jitter, uint2 key,
-                        uint rng_step)
+/* Where ray r's march starts: t_near + offset first_step (see above), the
+ * first step being the one a candidate at t_near takes. */
+inline real march_start(int ray, __global const real* origins,
+                        __global const real* directions, real t_near, const March* m,
+                        int jitter, uint2 key, uint rng_step)
 {
     if (!jitter)
         return t_near;
+#ifdef SCENE_CONTRACTION
+    const real3 y = (vload3(ray, origins) + vload3(ray, directions) * t_near - m->centre)
+                    * m->scale;
+    const real first_step = contracted_step(y, m);
+#else
+    const real first_step = m->step;
+#endif
     const uint4 bits = philox4x32_10(
         (uint4)(ray, 0, rng_step, PHILOX_STREAM_MARCH_JITTER), key);
-    return t_near + philox_uniform(bits.x) * step;
+    return t_near + philox_uniform(bits.x) * first_step;
 }
 
 #define MARCH_ARGS                                                              \
@@ -309,13 +410,14 @@ inline real march_start(int ray, real t_near, real step, int jitter, uint2 key,
         __global const real* directions, __global const real* t_near,          \
         __global const real* t_far, const real3 box_min,                        \
         const real3 cells_per_unit, const real3 block_size, const int resolution, \
-        const int block_resolution, const real step, const int max_samples,     \
-        const int jitter, const uint2 key, const uint rng_step,                 \
-        __global const uint* cells, __global const uint* blocks
+        const int block_resolution, const real step, const real3 centre,        \
+        const real3 scale, const real far_step, const int max_samples,          \
+        const int jitter, const uint2 key,                                      \
+        const uint rng_step, __global const uint* cells, __global const uint* blocks
 
 #define MARCH_OF_ARGS                                                           \
     {box_min, cells_per_unit, block_size, resolution, block_resolution, step,    \
-     (real)1 / step}
+     (real)1 / step, centre, scale, far_step}
 
 /* count_r = the number of samples ray r keeps, at most max_samples.
  * origins, directions: real [R, 3]; t_near, t_far: real [R]; cells: uint
@@ -327,7 +429,8 @@ __kernel void march_counts(MARCH_ARGS, __global int* packed_info)
     if (ray >= n_rays)
         return;
     const March m = MARCH_OF_ARGS;
-    const real t0 = march_start(ray, t_near[ray], step, jitter, key, rng_step);
+    const real t0 = march_start(ray, origins, directions, t_near[ray], &m, jitter, key,
+                                rng_step);
     const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
     packed_info[2 * ray + 1] = march_ray(ray, &r, t0, t_far[ray], max_samples, &m, cells,
                                          blocks, false, 0, 0, 0, 0);
@@ -355,7 +458,8 @@ __kernel void march_samples(MARCH_ARGS, const int capacity, __global int* packed
     if (room == 0)
         return;
     const March m = MARCH_OF_ARGS;
-    const real t0 = march_start(ray, t_near[ray], step, jitter, key, rng_step);
+    const real t0 = march_start(ray, origins, directions, t_near[ray], &m, jitter, key,
+                                rng_step);
     const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
     march_ray(ray, &r, t0, t_far[ray], room, &m, cells, blocks, true, packed.s0, t_starts,
               t_ends, ray_indices);

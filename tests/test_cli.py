@@ -102,3 +102,59 @@ def test_entry_point_runs_as_a_program():
     done = subprocess.run([sys.executable, "-m", "clnerf.cli", "devices"],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and "device 0:0" in done.stdout
+
+
+def test_print_config_shows_what_a_new_run_would_use(capsys):
+    printed = run_cli_json(capsys, "train", "--model", "tiny", "--lr", "0.02", "--print-config")
+    assert printed["train_config"]["model"] == "tiny" and printed["train_config"]["lr"] == 0.02
+    assert printed["model_config"]["width"] == 128  # the model's own defaults, all of them
+    assert printed["data"] == {"path": None, "downscale": 1, "background": [1.0, 1.0, 1.0]}
+
+
+def test_config_file_sets_fields_and_options_win(tmp_path, capsys):
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"train_config": {"model": "tiny", "batch_rays": 128, "lr": 0.1},
+                                "model_config": {"width": 32},
+                                "data": {"downscale": 2, "background": [0, 0, 0]}}))
+    printed = run_cli_json(capsys, "train", "--config", path, "--lr", "0.03", "--print-config")
+    assert printed["train_config"]["batch_rays"] == 128 and printed["train_config"]["lr"] == 0.03
+    assert printed["model_config"]["width"] == 32
+    assert printed["data"]["downscale"] == 2 and printed["data"]["background"] == [0, 0, 0]
+
+
+def test_a_run_folders_config_repeats_the_run(trained, tmp_path, capsys):
+    again = tmp_path / "again"
+    assert main(["train", "--config", str(trained / "config.json"), "--out", str(again),
+                 "--steps", "12", "--quiet"]) == 0
+    capsys.readouterr()
+    first, second = (json.loads((run / "config.json").read_text()) for run in (trained, again))
+    # the same model config, given in full this time rather than as no overrides
+    assert second["model_config"] == first["model_config"]
+    for record in (first, second):
+        record["train_config"].pop("model_config")
+    assert second["train_config"] == first["train_config"]
+    assert second["data"] == first["data"]
+    a, b = load_checkpoint(trained), load_checkpoint(again)
+    for x, y in zip(a["params"], b["params"]):
+        np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("document, fragments", [
+    ({"train_config": {"lrate": 1}}, ["train_config", "unknown field(s) lrate"]),
+    ({"train_config": {"batch_rays": 0}}, ["train_config.batch_rays", "an integer >= 1"]),
+    ({"model_config": {"width": "wide"}}, ["model_config.width", "expected int"]),
+    ({"data": {"downscale": 1.5}}, ["data.downscale", "an integer >= 1"]),
+    ({"optimiser": {}}, ["unknown field(s) optimiser"]),
+], ids=["unknown field", "out of range", "wrong type", "bad data setting", "unknown section"])
+def test_bad_config_file_is_a_data_error(tmp_path, capsys, document, fragments):
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(document))
+    code = main(["train", "--model", "tiny", "--config", str(path), "--print-config"])
+    err = capsys.readouterr().err
+    assert code == 2 and str(path) in err and all(f in err for f in fragments), err
+
+
+def run_cli_json(capsys, *argv) -> dict:
+    """The CLI's pretty-printed JSON output (--print-config)."""
+    assert main([str(a) for a in argv]) == 0
+    return json.loads(capsys.readouterr().out)

@@ -217,12 +217,23 @@ def test_ngp_per_frame_intrinsics_override_the_top_level(tmp_path, rng):
     )
 
 
-def test_ngp_camera_angle_and_box_from_aabb_scale(tmp_path, rng):
-    write_ngp(tmp_path, random_rgba(rng, 3), camera_angle_x=ANGLE, aabb_scale=2)
+@pytest.mark.parametrize("aabb_scale", [1, 2, 16])
+def test_ngp_camera_angle_and_box_from_aabb_scale(tmp_path, rng, aabb_scale):
+    """aabb_scale 1: instant-ngp's unit cube is the box; above 1 the scene is
+    unbounded and the unit cube its foreground (instant-ngp's scale 0.33)."""
+    write_ngp(tmp_path, random_rgba(rng, 3), camera_angle_x=ANGLE, aabb_scale=aabb_scale)
     data = load_dataset(tmp_path)
     np.testing.assert_allclose(data.train.intrinsics[0], [SIZE, SIZE, SIZE / 2, SIZE / 2])
-    np.testing.assert_allclose(data.aabb_max, [1 / 0.33] * 3, rtol=1e-6)  # instant-ngp's scale 0.33
-    np.testing.assert_allclose(data.aabb_min, [-1 / 0.33] * 3, rtol=1e-6)
+    np.testing.assert_allclose(data.aabb_max, [0.5 / 0.33] * 3, rtol=1e-6)
+    np.testing.assert_allclose(data.aabb_min, [-0.5 / 0.33] * 3, rtol=1e-6)
+    assert data.unbounded == (aabb_scale > 1)
+
+
+def test_nerfstudio_photos_are_unbounded_masked_objects_are_not(tmp_path, rng):
+    write_ngp(tmp_path / "photos", [image[..., :3] for image in random_rgba(rng, 3)], fl_x=8.0)
+    write_ngp(tmp_path / "masked", random_rgba(rng, 3), fl_x=8.0)
+    assert load_dataset(tmp_path / "photos").unbounded
+    assert not load_dataset(tmp_path / "masked").unbounded
 
 
 def test_ngp_offset_moves_the_box_as_instant_ngp_cycles_axes(tmp_path, rng):

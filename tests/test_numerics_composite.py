@@ -260,6 +260,36 @@ def test_long_rays(rt, dtype, rng, background):
     check(rt, dtype, data, upstream(rng, len(rays)), "rays of 1 and 4096 samples")
 
 
+def unbounded_rays(rng):
+    """Samples spaced as in a contracted scene's march: steps of
+    clamp(t / 256, 2^-9, inf) from t = 0.05 to 10^3, so far samples are
+    longer than near ones by three decades and sigma dt reaches 1e3 and
+    beyond there for the same density. Densities: a thin fog, a fog with a
+    surface halfway, and a far backdrop (dense only past t = 100, sigma dt
+    about 2e3 there) in front of which the ray is nearly empty."""
+    starts = [0.05]
+    while starts[-1] < 1e3:
+        starts.append(starts[-1] + max(starts[-1] / 256, 2.0**-9))
+    t = np.array(starts)
+    t_start, t_end = t[:-1], t[1:]
+    fog = rng.exponential(0.05, t_start.size)
+    surface = fog + np.where(np.abs(t_start - 3.0) < 0.05, 40.0, 0.0)
+    backdrop = np.where(t_start > 100, 500.0, 1e-4)
+    sigma = np.concatenate([fog, surface, backdrop])
+    packed = np.array([[k * t_start.size, t_start.size] for k in range(3)], np.int32)
+    return sigma, np.tile(t_start, 3), np.tile(t_end, 3), packed
+
+
+@pytest.mark.parametrize("background", [0.0, 1.0])
+def test_unbounded_spacing(rt, dtype, rng, background):
+    """The long far samples of an unbounded scene are stiff (sigma dt >> 1)
+    and still composite within the tolerance."""
+    sigma, t_start, t_end, packed = unbounded_rays(rng)
+    assert (sigma * (t_end - t_start)).max() > 1e3 and packed[0, 1] > 1500
+    data = with_colours(rng, sigma, t_start, t_end, packed, np.full(3, background))
+    check(rt, dtype, data, upstream(rng, len(packed)), "unbounded spacing to t = 1e3")
+
+
 def stretch_then_surface(rng, n=4095):
     """4095 samples of equal optical depth 69/4095 (T = 1e-30 behind them),
     a surface (x = 10) and one more sample."""

@@ -10,6 +10,7 @@ densities of a smooth field at them match to 1e-12 (float64) or 1e-5
 that of the threshold.
 """
 
+
 import numpy as np
 import pytest
 import torch
@@ -22,7 +23,7 @@ from clnerf.run.step import TrainConfig, Trainer
 from clnerf.stages.blocked import from_blocked
 from clnerf.stages.occupancy import OCCUPANCY_BLOCK, OccupancyGrid
 from clnerf.stages.rays import Rays
-from clnerf.stages.sampling import PackedSamples, Sampler
+from clnerf.stages.sampling import FAR_STEPS_PER_CELL, PackedSamples, Sampler
 
 PHILOX_STREAM_MARCH_JITTER = 3  # kernels/common.h
 PHILOX_STREAM_OCCUPANCY = 4
@@ -487,3 +488,148 @@ def grid_update_matches(rt, source, rng) -> bool:
 def test_grid_mutations_are_caught(rt, rng, old, new):
     assert grid_update_matches(rt, None, rng)
     assert not grid_update_matches(rt, mutated_source("occupancy.cl", old, new), rng)
+
+
+# ------------------------------------------------------------- contraction
+
+
+def unit_box_map(aabb, dtype):
+    """(centre, scale) taking the box to [-1, 1]^3, in the kernels' precision."""
+    lo, hi = np.asarray(aabb[:3], float), np.asarray(aabb[3:], float)
+    return ((lo + hi) / 2).astype(dtype), (2 / (hi - lo)).astype(dtype)
+
+
+def field_coordinates(x, aabb, dtype):
+    """sampling.cl's field_coordinates in the kernels' precision: the box to
+    [-1, 1]^3, the L-inf contraction beyond it, halved."""
+    real = dtype.type
+    centre, scale = unit_box_map(aabb, dtype)
+    y = (x - centre) * scale
+    n = np.abs(y).max(-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        contracted = (real(2) - real(1) / n) * (y / n)
+    return np.where(n <= 1, y, contracted) * real(0.5)
+
+
+def far_step(aabb, resolution):
+    """Sampler.march's world step at |y| = 1 beyond the foreground."""
+    _, scale = unit_box_map(aabb, np.float64)
+    return 2 * (2 / resolution / FAR_STEPS_PER_CELL) / scale.max()
+
+
+def reference_contracted_march(origins, directions, t_near, t_far, occupied, aabb,
+                               resolution, step_size, max_samples, offsets):
+    """The contracted march ray by ray, in the kernels' precision and
+    operation order. Returns (packed_info [R, 2], t_starts, t_ends, ray_indices)."""
+    dtype = origins.dtype
+    real = dtype.type
+    step, beyond, half = real(step_size), real(far_step(aabb, resolution)), \
+        real(resolution) * real(0.5)
+    centre, scale = unit_box_map(aabb, dtype)
+
+    def step_at(p):  # contracted_step at the point p
+        n = np.abs((p - centre) * scale).max()
+        return max(step, n * n * beyond) if n > 1 else step
+
+    starts, ends, rays, counts = [], [], [], []
+    for r in range(len(origins)):
+        t, kept = t_near[r] + real(offsets[r]) * step_at(origins[r] + directions[r] * t_near[r]), 0
+        while kept < max_samples:
+            t_end = t + step_at(origins[r] + directions[r] * t)
+            if not t_end <= t_far[r]:
+                break
+            p = origins[r] + directions[r] * ((t + t_end) * real(0.5))
+            f = field_coordinates(p[None], aabb, dtype)[0]
+            cell = np.clip(np.floor((f + real(1)) * half), 0, resolution - 1).astype(int)
+            if occupied[(cell[0] * resolution + cell[1]) * resolution + cell[2]]:
+                starts.append(t), ends.append(t_end), rays.append(r)
+                kept += 1
+            t = t_end
+        counts.append(kept)
+    counts = np.array(counts)
+    packed_info = np.stack([np.cumsum(counts) - counts, counts], 1)
+    return (packed_info, np.array(starts, dtype), np.array(ends, dtype),
+            np.array(rays, np.int32))
+
+
+@pytest.mark.parametrize("jitter", [False, True])
+def test_contracted_march_matches_reference(rt, dtype, rng, jitter):
+    """Rays from inside and outside the foreground box run to far = 1e4
+    through a grid over all of (contracted) space, with steps uniform in
+    contracted space beyond the box; the kept samples are those of the host
+    march, bit for bit, and no ray takes more than the bound on candidates."""
+    n_rays, resolution, step_size, far = 60, 24, 0.02, 1e4
+    occupied = clustered_occupancy(rng, resolution, 0.5, 0.4)
+    grid = grid_with(rt, dtype, occupied, resolution)
+    origins, directions = random_rays(rng, n_rays, dtype)
+    o, d = rt.to_device(origins), rt.to_device(directions)
+    everywhere = (-np.inf,) * 3 + (np.inf,) * 3
+    t_near, t_far = Rays(rt, dtype).clip_to_box(o, d, everywhere, 0.05, far)
+    assert np.all(t_near.get() == dtype.type(0.05)) and np.all(t_far.get() == dtype.type(far))
+    samples = Sampler(rt, dtype, contraction=True).march(
+        o, d, t_near, t_far, grid, step_size, 1024, seed=5, step=2, jitter=jitter)
+    total = int(samples.total.get()[0])
+    got = (samples.packed_info.get(), samples.t_starts.get()[:total],
+           samples.t_ends.get()[:total], samples.ray_indices.get()[:total])
+    offsets = march_offsets(n_rays, 5, 2) if jitter else np.zeros(n_rays)
+    want = reference_contracted_march(origins, directions, t_near.get(), t_far.get(), occupied,
+                                      BOX, resolution, step_size, 1024, offsets)
+    assert_same_samples(got, want)
+    lengths = got[2] - got[1]
+    assert lengths.max() > 1000 * lengths.min()  # far steps are long ones
+    # at most: crossing the foreground (its diagonal / step), then about
+    # FAR_STEPS_PER_CELL G / 4 steps to infinity (twice that for the square's diagonal)
+    foreground = np.linalg.norm(np.subtract(BOX[3:], BOX[:3])) / step_size
+    assert got[0][:, 1].max() <= foreground + FAR_STEPS_PER_CELL * resolution
+
+
+def contracted_march_matches(rt, source, rng) -> bool:
+    resolution, n_rays = 16, 40
+    occupied = clustered_occupancy(rng, resolution, 0.6, 0.5)
+    grid = grid_with(rt, np.float64, occupied, resolution)
+    origins, directions = random_rays(rng, n_rays, np.float64)
+    o, d = rt.to_device(origins), rt.to_device(directions)
+    t_near, t_far = Rays(rt, np.float64).clip_to_box(o, d, (-np.inf,) * 3 + (np.inf,) * 3,
+                                                     0.05, 100.0)
+    samples = Sampler(rt, np.float64, source, contraction=True).march(
+        o, d, t_near, t_far, grid, 0.03, 1024, jitter=False)
+    total = int(samples.total.get()[0])
+    got = (samples.packed_info.get(), samples.t_starts.get()[:total],
+           samples.t_ends.get()[:total], samples.ray_indices.get()[:total])
+    want = reference_contracted_march(origins, directions, t_near.get(), t_far.get(), occupied,
+                                      BOX, resolution, 0.03, 1024, np.zeros(n_rays))
+    return all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(got, want))
+
+
+@pytest.mark.parametrize("old,new", [
+    ("((real)2 - (real)1 / n) * (y / n)", "((real)2 - n) * (y / n)"),  # wrong contraction
+    ("fmax(m->step, n * n * m->far_step)", "fmax(m->step, n * m->far_step)"),  # far steps
+    ("floor((f + (real)1) * half_cells)", "floor(f * half_cells)"),  # cell of the wrong point
+])
+def test_contracted_march_mutations_are_caught(rt, rng, old, new):
+    assert contracted_march_matches(rt, None, rng)
+    assert not contracted_march_matches(rt, mutated_source("sampling.cl", old, new), rng)
+
+
+def test_contracted_points_cover_all_of_space(rt, dtype, rng):
+    """sample_points built with the contraction: the foreground box at
+    [-1/2, 1/2]^3, everything beyond it inside [-1, 1]^3."""
+    n = 500
+    lo, hi = np.asarray(BOX[:3]), np.asarray(BOX[3:])
+    inside = rng.uniform(lo, hi, (n, 3))
+    away = rng.normal(size=(n, 3))
+    far = away / np.linalg.norm(away, axis=1, keepdims=True) * (3 + 10.0 ** rng.uniform(0, 6, (n, 1)))
+    points = np.concatenate([inside, far]).astype(dtype)
+    origins = rt.to_device(points)
+    directions = rt.to_device(np.tile(np.array([1.0, 0, 0], dtype), (2 * n, 1)))
+    samples = PackedSamples.empty(rt, 2 * n, 2 * n, dtype)
+    samples.t_starts.set(np.zeros(2 * n, dtype))
+    samples.t_ends.set(np.zeros(2 * n, dtype))
+    samples.ray_indices.set(np.arange(2 * n, dtype=np.int32))
+    samples.total.set(np.array([2 * n], np.int32))
+    positions, _ = Sampler(rt, dtype, contraction=True).points(samples, origins, directions, BOX)
+    got = from_blocked(positions.get(), 2 * n)
+    np.testing.assert_allclose(got, field_coordinates(points, BOX, dtype),
+                               rtol=4 * np.finfo(dtype).eps, atol=4 * np.finfo(dtype).eps)
+    assert np.abs(got[:n]).max() <= 0.5 and np.abs(got).max() <= 1.0
+    assert (np.abs(got[n:]).max(1) > 0.5).all()

@@ -41,10 +41,10 @@ def device_samples(rt, stage, t_near, t_far, n_samples, **options):
             samples.t_ends.get()[:total], samples.ray_indices.get()[:total])
 
 
-def reference_samples(t_near, t_far, n_samples, offsets):
+def reference_samples(t_near, t_far, n_samples, offsets, disparity=False):
     return [a.numpy() for a in ref.stratified_samples(
         torch.from_numpy(t_near).double(), torch.from_numpy(t_far).double(),
-        n_samples, offsets)]
+        n_samples, offsets, disparity)]
 
 
 def assert_samples_match(got, want, dtype):
@@ -114,6 +114,33 @@ def test_jittered_samples_match_reference(rt, dtype, rng, n_rays, n_samples):
                          seed=seed, step=step)
     offsets = ref.sample_edge_offsets(n_rays, n_samples, seed, step)
     assert_samples_match(got, reference_samples(t_near, t_far, n_samples, offsets), dtype)
+
+
+@pytest.mark.parametrize("jitter", [False, True])
+def test_contracted_scene_samples_are_uniform_in_disparity(rt, dtype, rng, jitter):
+    """Built for a scene contraction, the strata are uniform in 1 / t: far
+    samples long, near ones short, over rays to t = 1e3."""
+    n_rays, n_samples = 50, 32
+    t_near, _ = random_intervals(rng, n_rays, dtype, miss_fraction=0.2)
+    t_far = np.where(np.arange(n_rays) % 5 == 0, t_near, 1e3).astype(dtype)
+    got = device_samples(rt, Sampler(rt, dtype, contraction=True), t_near, t_far, n_samples,
+                         seed=9, step=4, jitter=jitter)
+    offsets = (ref.sample_edge_offsets(n_rays, n_samples, 9, 4) if jitter
+               else torch.zeros(n_rays, n_samples + 1))
+    want = reference_samples(t_near, t_far, n_samples, offsets, disparity=True)
+    packed_info, t_starts, t_ends, ray_indices = got
+    np.testing.assert_array_equal(packed_info, want[0])
+    np.testing.assert_array_equal(ray_indices, want[3])
+    # edge t = 1 / ((1 - s) / near + s / far): the roundings of s = (k + offset) / n
+    # (2 eps relative) reach t multiplied by dt/ds s / t = t (1/near - 1/far) s < t / near,
+    # the rest add a few eps: |error| <= 4 eps (1 + t / near) t
+    eps = 1e-15 if dtype == np.float64 else EPS32
+    for got_t, want_t in ((t_starts, want[1]), (t_ends, want[2])):
+        near = t_near[ray_indices].astype(np.float64)
+        bound = 4 * eps * (1 + want_t / near) * want_t
+        assert (np.abs(got_t - want_t) <= bound).all(), np.max(np.abs(got_t - want_t) / bound)
+    lengths = t_ends - t_starts
+    assert lengths.max() > 100 * lengths.min()
 
 
 def test_all_rays_missing_give_no_samples(rt, dtype):

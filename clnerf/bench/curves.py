@@ -52,7 +52,7 @@ class OpenCLBackend:
     backend = "opencl"
 
     def __init__(self, rt, dataset, config: TrainConfig):
-        bounds = scene_bounds(dataset)
+        bounds = scene_bounds(dataset, config)
         self.trainer = Trainer(rt, dataset.train, bounds, dataset.background, config)
         self.renderer = view_renderer(rt, self.trainer.field, bounds, config, self.trainer.grid)
         self.background = dataset.background

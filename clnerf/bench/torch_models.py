@@ -449,7 +449,7 @@ class TorchBackend:
         keep_freed_memory()
         self.field = module_cls(model_config, config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
-        bounds = scene_bounds(dataset)
+        bounds = scene_bounds(dataset, config)
         self.grid = None
         if config.grid_resolution:
             self.grid = TorchOccupancyGrid(bounds.aabb, config.grid_resolution,

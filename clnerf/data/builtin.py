@@ -53,6 +53,7 @@ LIGHT_TOWARDS = (0.55, -0.45, 0.70)  # direction from the scene to the (distant)
 LIGHT = (np.float32(LIGHT_TOWARDS) / np.float32(np.linalg.norm(LIGHT_TOWARDS)))[:, None]  # [3, 1]
 AMBIENT = 0.3
 SURFACE_OFFSET = 1e-3  # shadow rays start this far off the surface
+BACKDROP_RADIUS = 30.0  # the unbounded variant's backdrop: a sphere this far around the scene
 
 Texture = Callable[[np.ndarray, np.ndarray], np.ndarray]  # points, normals [3, R] -> albedo [3, R]
 
@@ -198,10 +199,14 @@ class Solid:
         return t
 
 
-def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
+def load_builtin(seed: int, scale: Downscale, background, splits,
+                 backdrop: bool = False) -> Dataset:
     """The built-in scene for ``seed``: 100 views of 100x100 pixels (divided
     by the downscale), composited onto ``background``; only the views of
-    ``splits`` are rendered."""
+    ``splits`` are rendered. With ``backdrop``, the unbounded variant: the
+    scene stands inside a textured sphere BACKDROP_RADIUS away, which every
+    ray that misses the solids meets (no transparent pixels; the box is its
+    foreground)."""
     downscale = scale.factor_for(IMAGE_SIZE, IMAGE_SIZE, "the built-in scene")
     solids = still_life(np.random.default_rng(seed))
     indices = holdout_indices(NUM_VIEWS, "the built-in scene")
@@ -209,7 +214,7 @@ def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
     poses = hemisphere_cameras(NUM_VIEWS, CAMERA_DISTANCE)
     focal = focal_from_angle(CAMERA_ANGLE, IMAGE_SIZE)
     premultiplied, alpha = render(solids, poses[rendered], focal, IMAGE_SIZE,
-                                  SUPERSAMPLING * downscale)
+                                  SUPERSAMPLING * downscale, backdrop)
     intrinsics = np.float32([focal, focal, IMAGE_SIZE / 2, IMAGE_SIZE / 2]) / downscale
     views = Split(
         images=np.stack(
@@ -223,8 +228,8 @@ def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
     aabb_min, aabb_max = cube(np.zeros(3), HALF_SIZE)
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
     return Dataset(
-        name="builtin",
-        source=f"built-in scene (seed {seed})",
+        name="builtin-backdrop" if backdrop else "builtin",
+        source=f"built-in scene (seed {seed}{', with a backdrop' if backdrop else ''})",
         **{split: views.select(np.searchsorted(rendered, indices[split]))
            if split in splits else None for split in SPLITS},
         split_rule=EVERY_8TH_HELD_OUT,
@@ -233,6 +238,7 @@ def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
         near=near,
         far=far,
         background=np.asarray(background, np.float32),
+        unbounded=backdrop,
     )
 
 
@@ -307,7 +313,8 @@ def hemisphere_cameras(num_views: int, distance: float) -> np.ndarray:
     return look_at(eyes, np.zeros(3))
 
 
-def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, factor: int):
+def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, factor: int,
+           backdrop: bool = False):
     """Premultiplied colour float32 [N, s, s, 3] and alpha [N, s, s] of
     ``size`` x ``size`` views, s = size * SUPERSAMPLING / factor: rays through
     the centres of the sub-pixels, averaged over factor x factor blocks."""
@@ -315,7 +322,7 @@ def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, fact
     camera_rays = camera_directions(focal * SUPERSAMPLING, fine)  # [3, fine * fine]
     colours, alphas = [], []
     for pose in poses:
-        colour, alpha = shade(solids, pose[:3, 3:], pose[:3, :3] @ camera_rays)
+        colour, alpha = shade(solids, pose[:3, 3:], pose[:3, :3] @ camera_rays, backdrop)
         colours.append(block_mean(colour.T.reshape(fine, fine, 3), factor))
         alphas.append(block_mean(alpha.reshape(fine, fine), factor))
     return np.stack(colours), np.stack(alphas)
@@ -330,9 +337,11 @@ def camera_directions(focal: float, size: int) -> np.ndarray:
     return (directions / np.linalg.norm(directions, axis=0)).astype(np.float32)
 
 
-def shade(solids: list[Solid], origin: np.ndarray, directions: np.ndarray):
+def shade(solids: list[Solid], origin: np.ndarray, directions: np.ndarray,
+          backdrop: bool = False):
     """Colour float32 [3, R] (0 where nothing is hit) and coverage [R] of the
-    rays from ``origin`` [3, 1] along ``directions`` [3, R]."""
+    rays from ``origin`` [3, 1] along ``directions`` [3, R]; with
+    ``backdrop``, the rays that miss every solid meet the backdrop sphere."""
     distances = np.stack([solid.distance(origin, directions) for solid in solids])  # [S, R]
     nearest = distances.argmin(axis=0)
     t = distances.min(axis=0)
@@ -342,7 +351,26 @@ def shade(solids: list[Solid], origin: np.ndarray, directions: np.ndarray):
         rays = np.flatnonzero(hit & (nearest == index))
         seen_along = _columns(directions, rays)
         colour[:, rays] = lit_colour(solids, solid, origin + t[rays] * seen_along, seen_along)
+    if backdrop:
+        rays = np.flatnonzero(~hit)
+        colour[:, rays] = backdrop_colour(origin, _columns(directions, rays))
+        hit[:] = True
     return colour, hit.astype(np.float32)
+
+
+def backdrop_colour(origin: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Colour [3, R] where rays from ``origin`` (inside it) meet the backdrop,
+    the sphere of radius BACKDROP_RADIUS around the scene: a sky-to-ground
+    gradient under a coarse latitude-longitude checker, unlit."""
+    b = dot(origin, directions)
+    t = -b + np.sqrt(b * b - (dot(origin, origin) - BACKDROP_RADIUS**2))  # the far root
+    points = origin + t * directions
+    height = points[2] / BACKDROP_RADIUS  # -1 .. 1
+    sky, ground = np.float32([[0.45], [0.62], [0.85]]), np.float32([[0.55], [0.45], [0.3]])
+    gradient = ground + (sky - ground) * np.clip(0.5 + height, 0, 1)
+    checker = lat_long_checker(points, points / BACKDROP_RADIUS,
+                               (np.float32([1, 1, 1]), np.float32([0.7, 0.7, 0.7])), cells=12)
+    return (gradient * checker).astype(np.float32)
 
 
 def lit_colour(

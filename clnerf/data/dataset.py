@@ -78,8 +78,11 @@ class Dataset:
     aabb_min: np.ndarray  # float32 [3], scene box corner in world units
     aabb_max: np.ndarray  # float32 [3]
     near: float  # no ray needs samples closer to its camera than this
-    far: float  # nor farther than this
+    far: float  # nor farther than this (in a bounded scene)
     background: np.ndarray  # float32 [3], the colour the images were composited onto
+    # Whether the scene goes on beyond the box (a real capture's background):
+    # the box is then its foreground, and training contracts what lies beyond.
+    unbounded: bool = False
 
     def split(self, name: str) -> Split:
         """The split ``name`` ("train" or "test"); it must have been loaded."""

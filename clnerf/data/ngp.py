@@ -7,8 +7,10 @@ Every 8th view is held out for testing.
 The scene box: a file written for instant-ngp (one with ``aabb_scale``,
 ``scale`` or ``offset``) gets the box instant-ngp itself would use, the cube
 ``0.5 +- aabb_scale / 2`` of its unit space mapped back into the file's world
-coordinates; a nerfstudio file gets a box derived from its cameras
-(:func:`clnerf.data.cameras.box_from_cameras`).
+coordinates, or for ``aabb_scale`` > 1 an unbounded scene with the unit cube
+as its foreground; a nerfstudio file gets a box derived from its cameras
+(:func:`clnerf.data.cameras.box_from_cameras`), unbounded unless its images
+have an alpha channel (a masked object).
 """
 
 from __future__ import annotations
@@ -48,9 +50,11 @@ def load_ngp(
                          progress)
     poses, intrinsics, (height, width) = camera_arrays(every_frame)
     if any(field in document for field in NGP_FIELDS):
-        aabb_min, aabb_max = ngp_box(path, document)
+        aabb_min, aabb_max, unbounded = ngp_box(path, document)
     else:
         aabb_min, aabb_max = box_from_cameras(poses, intrinsics, width, height, str(path))
+        decoded = next(split for split in loaded.values() if split is not None)
+        unbounded = decoded.alpha is None  # photos of a whole scene, not of a masked object
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
     return Dataset(
         name=name,
@@ -62,21 +66,28 @@ def load_ngp(
         near=near,
         far=far,
         background=np.asarray(background, np.float32),
+        unbounded=unbounded,
     )
 
 
-def ngp_box(path: Path, document: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The scene box (aabb_min, aabb_max, float32 [3]) instant-ngp uses for
-    ``document``, in its world coordinates.
+def ngp_box(path: Path, document: dict) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The scene box (aabb_min, aabb_max, float32 [3]) for ``document``, in
+    its world coordinates, and whether the scene is unbounded.
 
     instant-ngp maps a world point (x, y, z) to (y, z, x) * scale + offset
     and bounds the scene by the cube 0.5 +- aabb_scale / 2 in that space.
+    With aabb_scale 1 that cube is the box; a larger aabb_scale says the
+    scene reaches beyond the unit cube 0.5 +- 1/2, which becomes the
+    foreground of an unbounded scene (contracted beyond it, out to any
+    distance rather than to aabb_scale).
     """
     aabb_scale = positive_number(document.get("aabb_scale", 1), f"{path}: aabb_scale")
     scale = positive_number(document.get("scale", NGP_DEFAULT_SCALE), f"{path}: scale")
     offset = _vector3(document.get("offset", NGP_DEFAULT_OFFSET), f"{path}: offset")
     centre = (0.5 - offset[[2, 0, 1]]) / scale  # undo the axis cycle and the offset
-    return cube(centre, 0.5 * aabb_scale / scale)
+    if aabb_scale > 1:
+        return (*cube(centre, 0.5 / scale), True)
+    return (*cube(centre, 0.5 * aabb_scale / scale), False)
 
 
 def _vector3(value, where: str) -> np.ndarray:

@@ -27,11 +27,24 @@ from ..stages.sampling import PackedSamples, Sampler
 
 @dataclass(frozen=True)
 class SceneBounds:
-    """Where the scene is: a box in world units and a ray parameter range."""
+    """Where the scene is: a box in world units and a ray parameter range.
+
+    A bounded scene lies in the box; rays are clipped to it. With
+    ``contraction`` the box is the foreground of a scene that goes on to
+    infinity: rays span [near, far] and the field sees contracted
+    coordinates (``kernels/sampling.cl``, field_coordinates), marched with
+    steps uniform in contracted space beyond the box.
+    """
 
     aabb: tuple  # (xmin, ymin, zmin, xmax, ymax, zmax)
     near: float
     far: float
+    contraction: bool = False  # the L-inf scene contraction beyond the box
+
+    @property
+    def clip_box(self) -> tuple:
+        """The box rays are clipped to: the scene box, or all of space."""
+        return self.aabb if not self.contraction else (-np.inf,) * 3 + (np.inf,) * 3
 
 
 class Renderer:
@@ -57,7 +70,7 @@ class Renderer:
         self.rt, self.field, self.bounds, self.n_samples = rt, field, bounds, n_samples
         self.grid, self.max_samples = grid, max_samples
         self.rays = Rays(rt, dtype)
-        self.sampler = Sampler(rt, dtype)
+        self.sampler = Sampler(rt, dtype, contraction=bounds.contraction)
         # trained by a colour loss only: the backward needs no opacity or depth terms
         defines = {"COLOUR_LOSS_ONLY": True}
         if transmittance_stop:
@@ -108,7 +121,7 @@ class Renderer:
         if n_rays != self._n_rays:
             self._ray_buffers(n_rays)
         b = self.bounds
-        t_near, t_far = self.rays.clip_to_box(origins, directions, b.aabb, b.near, b.far,
+        t_near, t_far = self.rays.clip_to_box(origins, directions, b.clip_box, b.near, b.far,
                                               out=self._bounds)
         if self.grid is None:
             samples = self.sampler.stratified(t_near, t_far, self.n_samples, seed, step, jitter,

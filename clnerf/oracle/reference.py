@@ -157,21 +157,28 @@ def sample_edge_offsets(n_rays, n_samples, seed, step):
     return philox_uniform(philox4x32_10(counter, philox_key(seed))[..., 0]) - 0.5
 
 
-def stratified_samples(t_near, t_far, n_samples, edge_offsets):
+def stratified_samples(t_near, t_far, n_samples, edge_offsets, disparity: bool = False):
     """Stratified intervals packed per ray.
 
     A hitting ray (t_far > t_near) gets the n intervals between the edges
     ``e_0 = t_near, e_n = t_far, e_k = t_near + (k + offset_k) w`` with
-    ``w = (t_far - t_near) / n``; a missing ray none. edge_offsets: [R, n + 1]
-    (zeros for the midpoint grid). Returns (packed_info int64 [R, 2] (start,
-    count), t_starts [S], t_ends [S], ray_indices int64 [S]).
+    ``w = (t_far - t_near) / n``; a missing ray none. With ``disparity`` the
+    strata are uniform in 1/t instead (a contracted scene):
+    ``1/e_k = (1 - s_k) / t_near + s_k / t_far`` with ``s_k = (k + offset_k) / n``.
+    edge_offsets: [R, n + 1] (zeros for the midpoint grid). Returns
+    (packed_info int64 [R, 2] (start, count), t_starts [S], t_ends [S],
+    ray_indices int64 [S]).
     """
     hit = t_far > t_near
     counts = torch.where(hit, n_samples, 0)
     starts = torch.cumsum(counts, 0) - counts
     k = torch.arange(n_samples + 1, dtype=t_near.dtype)
-    width = (t_far - t_near) / n_samples
-    edges = t_near[:, None] + (k + edge_offsets.to(t_near.dtype)) * width[:, None]
+    fraction = (k + edge_offsets.to(t_near.dtype)) / n_samples
+    if disparity:
+        edges = 1 / ((1 - fraction) / t_near[:, None] + fraction / t_far[:, None])
+    else:
+        edges = t_near[:, None] + fraction * (t_far - t_near)[:, None]
+    edges = edges.clone()
     edges[:, 0], edges[:, -1] = t_near, t_far
     t_starts, t_ends = edges[hit, :-1].reshape(-1), edges[hit, 1:].reshape(-1)
     ray_indices = torch.arange(len(t_near))[hit].repeat_interleave(n_samples)

@@ -73,10 +73,21 @@ class RunOptions:
     progress: bool = True  # show a progress bar
 
 
-def scene_bounds(dataset) -> SceneBounds:
-    return SceneBounds(tuple(float(v) for v in dataset.aabb_min) +
-                       tuple(float(v) for v in dataset.aabb_max),
-                       float(dataset.near), float(dataset.far))
+UNBOUNDED_FAR = 1000  # an unbounded scene's rays end this many box diagonals away
+
+
+def scene_bounds(dataset, config: TrainConfig) -> SceneBounds:
+    """Where the dataset's scene is, for training with ``config``: its box,
+    clipped to (bounded) or contracted beyond (unbounded: ``config.scene``,
+    "auto" taking the data's own kind), and the rays' range, which in an
+    unbounded scene runs UNBOUNDED_FAR box diagonals past the box."""
+    aabb = tuple(float(v) for v in dataset.aabb_min) + tuple(float(v) for v in dataset.aabb_max)
+    unbounded = dataset.unbounded if config.scene == "auto" else config.scene == "unbounded"
+    far = float(dataset.far)
+    if unbounded:
+        diagonal = float(np.linalg.norm(np.subtract(aabb[3:], aabb[:3])))
+        far = max(far, UNBOUNDED_FAR * diagonal)
+    return SceneBounds(aabb, float(dataset.near), far, contraction=unbounded)
 
 
 class Run:
@@ -87,7 +98,7 @@ class Run:
         self.rt, self.dataset, self.config = rt, dataset, config
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.bounds = scene_bounds(dataset)
+        self.bounds = scene_bounds(dataset, config)
         self.trainer = Trainer(rt, dataset.train, self.bounds, dataset.background, config)
         self.eval_renderer = view_renderer(rt, self.trainer.field, self.bounds, config,
                                            self.trainer.grid)
@@ -112,7 +123,7 @@ class Run:
                 "model_config": dataclasses.asdict(self.trainer.model_config),
                 "data": self.data_info,
                 "scene": {"aabb": list(self.bounds.aabb), "near": self.bounds.near,
-                          "far": self.bounds.far,
+                          "far": self.bounds.far, "contraction": self.bounds.contraction,
                           "background": [float(v) for v in self.dataset.background],
                           "height": self.dataset.height, "width": self.dataset.width,
                           "camera": orbit_camera(self.dataset.train)},

@@ -25,6 +25,7 @@ from ..stages.loss import LOSS_DEFINES
 from .step import TrainConfig
 
 DTYPES = ("float32", "float64")
+SCENE_KINDS = ("auto", "bounded", "unbounded")
 MAX_SEED = 2**64 - 1  # Philox keys and numpy generators take 64-bit seeds
 
 
@@ -81,6 +82,11 @@ def optional(inner):
     return check
 
 
+def boolean(value, where):
+    if not isinstance(value, bool):
+        _fail(where, "true or false", value)
+
+
 def text(value, where):
     if not isinstance(value, str):
         _fail(where, "a string", value)
@@ -124,6 +130,7 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
     "grid_resolution": integer(0),
     "grid_update_every": integer(1),
     "march_steps_per_diagonal": integer(1),
+    "scene": one_of(SCENE_KINDS),
     "target_samples": integer(0),
     "max_batch_rays": integer(1),
     "seed": integer(0, MAX_SEED),
@@ -133,11 +140,50 @@ CAMERA_RULES = {"up": vector(3, FINITE), "centre": vector(3, FINITE), "radius": 
                 "elevation_deg": number("a number in [-90, 90]", lambda value: abs(value) <= 90),
                 "intrinsics": vector(4, FINITE), "height": integer(1), "width": integer(1)}
 SCENE_RULES = {"aabb": vector(6, FINITE), "near": NON_NEGATIVE, "far": POSITIVE,
+               "contraction": boolean,
                "background": COLOUR, "height": integer(1), "width": integer(1),
                "camera": fields(CAMERA_RULES)}
 DATA_RULES = {"path": optional(text), "downscale": integer(1), "background": COLOUR}
 PROGRESS_RULES = {"step": integer(0), "train_seconds": NON_NEGATIVE, "next_eval_s": POSITIVE,
                   "batch_rays": integer(1), "samples_per_ray": NON_NEGATIVE}
+
+
+CONFIG_DATA_RULES = {"path": optional(text), "downscale": integer(1), "background": COLOUR}
+# the rest of a run record (config.json): allowed in a config file, not used
+RECORD_ONLY = ("scene", "step", "train_seconds", "next_eval_s", "batch_rays", "samples_per_ray")
+
+
+def config_file_settings(document, source) -> dict:
+    """What a config file for ``clnerf train --config`` sets, each field
+    checked by the rules of a checkpoint's run record:
+    ``{"train_config": {TrainConfig fields}, "data": {path, downscale,
+    background}}``, with the model config of either ``model_config`` or
+    ``train_config.model_config`` (the former wins) in
+    ``train_config["model_config"]``. Any subset of the fields will do; a
+    run folder's config.json (a full run record) repeats that run."""
+    where = f"{source}"
+    an_object(document, where)
+    _refuse_unknown(document, ("train_config", "model_config", "data", *RECORD_ONLY), where,
+                    "config file")
+    stored = document.get("train_config", {})
+    an_object(stored, f"{where}: train_config")
+    _refuse_unknown(stored, TRAIN_CONFIG_RULES, f"{where}: train_config", "TrainConfig")
+    for key, value in stored.items():
+        TRAIN_CONFIG_RULES[key](value, f"{where}: train_config.{key}")
+    model_config = document.get("model_config", {})
+    an_object(model_config, f"{where}: model_config")
+    train = {**stored, "model_config": {**stored.get("model_config", {}), **model_config}}
+    data = document.get("data", {})
+    an_object(data, f"{where}: data")
+    for key, rule in CONFIG_DATA_RULES.items():
+        if key in data:
+            rule(data[key], f"{where}: data.{key}")
+    return {"train_config": train, "data": {k: data[k] for k in CONFIG_DATA_RULES if k in data}}
+
+
+def checked_model_config(model: str, overrides: dict, source):
+    """The model's config with ``overrides``, every field checked (DataError)."""
+    return _model_config(MODELS[model].config, overrides, f"{source}: model_config", model)
 
 
 def check_run_record(run, source) -> None:

@@ -66,7 +66,8 @@ def load_saved_model(rt, path) -> SavedModel:
     field = MODELS[config.model].field(rt, dtype, model_config, seed=config.seed)
     restore_parameters(field, checkpoint["params"], source)
     scene = run["scene"]
-    bounds = SceneBounds(tuple(scene["aabb"]), scene["near"], scene["far"])
+    bounds = SceneBounds(tuple(scene["aabb"]), scene["near"], scene["far"],
+                         contraction=scene["contraction"])
     grid = make_grid(rt, dtype, bounds, config)
     restore_grid(grid, checkpoint["grid"], source)
     return SavedModel(source, run, config, field, grid, bounds)

@@ -43,6 +43,7 @@ class TrainConfig:
     grid_resolution: int = 0  # occupancy grid cells per axis; 0: no grid, stratified samples
     grid_update_every: int = 16  # steps between occupancy grid updates
     march_steps_per_diagonal: int = 512  # march step = box diagonal / this (with a grid)
+    scene: str = "auto"  # bounded, unbounded (contracted beyond the box) or auto: from the data
     target_samples: int = 0  # adapt rays per step to about this many samples; 0: fixed
     max_batch_rays: int = 1 << 15  # upper bound of the adapted rays per step
     seed: int = 0  # parameter initialisation and ray/sample draws

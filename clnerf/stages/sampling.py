@@ -33,6 +33,7 @@ from .rays import philox_key, real3
 from .stage import Stage
 
 LOCAL_SIZE = 64   # work-group size of the element-wise kernels
+FAR_STEPS_PER_CELL = 4  # contracted march: steps per grid cell beyond the foreground
 SCAN_GROUP = 128  # work-group size of the scan kernels (a build define)
 
 
@@ -64,8 +65,14 @@ class Sampler(Stage):
 
     kernel_file = "sampling.cl"
 
-    def __init__(self, rt=None, dtype="float", source=None):
-        super().__init__(rt, dtype, source, SCAN_GROUP=SCAN_GROUP)
+    def __init__(self, rt=None, dtype="float", source=None, contraction: bool = False):
+        """``contraction`` builds the kernels for a scene contraction (an
+        unbounded scene; ``kernels/sampling.cl``, field_coordinates): points
+        in contracted field coordinates, stratified samples uniform in
+        disparity, marching with steps that grow with distance."""
+        super().__init__(rt, dtype, source, SCAN_GROUP=SCAN_GROUP,
+                         SCENE_CONTRACTION=contraction)
+        self.contraction = contraction
         self._block_totals = self._block_starts = None  # int32 [>= n_blocks], grown on demand
 
     def stratified(self, t_near, t_far, n_samples: int, seed: int = 0,
@@ -126,6 +133,15 @@ class Sampler(Stage):
         Counts pass -> :meth:`pack` -> the same march again writing the
         samples; nothing is read back.
 
+        Built with ``contraction``, the grid covers the contracted field
+        coordinates of all of space (its ``aabb`` is the foreground box), and
+        candidate k + 1 starts where k ends, ``t_(k+1) = t_k + dt_k``: dt =
+        step_size in the foreground and, beyond it, the step that moves the
+        contracted point by 1 / FAR_STEPS_PER_CELL of a grid cell (``kernels/
+        sampling.cl``, contracted_step), so a ray takes about
+        ``FAR_STEPS_PER_CELL G / 4`` candidates from the foreground's edge to
+        infinity. Every candidate is tested.
+
         origins, directions: real [R, 3] (world units); t_near, t_far: real
         [R] from :meth:`Rays.clip_to_box`; grid: an
         :class:`clnerf.stages.occupancy.OccupancyGrid` (its ``aabb``, ``resolution``,
@@ -145,11 +161,16 @@ class Sampler(Stage):
         if samples.packed_info.shape != (n_rays, 2):
             raise ValueError(f"march: out needs packed_info [{n_rays}, 2]")
         capacity = samples.t_starts.shape[0]
+        centre, scale = box_to_unit_cube(grid.aabb)
+        # dt = 2 n^2 df / scale moves the contracted point (slope 1 / (2 n^2))
+        # by df = (2 / G) / FAR_STEPS_PER_CELL along the fastest axis
+        far_step = 2 * (2 / grid.resolution / FAR_STEPS_PER_CELL) / float(np.max(scale))
+        real = self.dtype.type
         args = (np.int32(n_rays), origins, directions, t_near, t_far,
                 real3(grid.aabb[:3], self.real), real3(grid.cells_per_unit, self.real),
                 real3(grid.block_size, self.real), np.int32(grid.resolution),
-                np.int32(grid.block_resolution), self.dtype.type(step_size),
-                np.int32(max_samples), np.int32(jitter), philox_key(seed), np.uint32(step),
+                np.int32(grid.block_resolution), real(step_size), real3(centre, self.real),
+                real3(scale, self.real), real(far_step), np.int32(max_samples), np.int32(jitter), philox_key(seed), np.uint32(step),
                 grid.bitfield, grid.block_bitfield)
         self.rt.launch(self.kernel("march_counts"), n_rays, LOCAL_SIZE, *args,
                        samples.packed_info)
@@ -191,8 +212,9 @@ class Sampler(Stage):
 
         x_s = o_r + d_r (t_start_s + t_end_s) / 2 for r = ray_indices[s],
         mapped by the box ``aabb`` = (xmin, ymin, zmin, xmax, ymax, zmax) to
-        [-1, 1]^3 as (x - centre) * 2 / (max - min), or left in world
-        coordinates when aabb is None. Slots past total[0] hold zeros.
+        [-1, 1]^3 as (x - centre) * 2 / (max - min) (and then contracted,
+        built with ``contraction``), or left in world coordinates when aabb
+        is None. Slots past total[0] hold zeros.
         origins, directions: real [R, 3]. Returns (positions, directions),
         real [NB, 3, 16] each, NB = ceil(capacity / 16).
         """
