@@ -6,6 +6,14 @@
  *   d_cam = ((u + 1/2 - cx) / fx, -(v + 1/2 - cy) / fy, -1),
  *   d = R d_cam / |R d_cam|,  o = t,  with cam_to_world = [R t; 0 1].
  * A pixel is addressed by (image, pixel) with pixel = v * width + u.
+ *
+ * Lens distortion (clnerf/data/lens.py has the models, the same inversion
+ * in float64 and its convergence bound): built with -DLENS_OPENCV or
+ * -DLENS_FISHEYE (and -DLENS_ITERATIONS=N), rays_from_pixels takes each
+ * image's coefficients and inverts the lens per pixel by N Newton steps on
+ * the distorted normalized coordinates x_d = ((u + 1/2 - cx) / fx,
+ * (v + 1/2 - cy) / fy) (OpenCV's frame, y down). Without either define the
+ * pinhole kernel is built, as above, with no distortion argument.
  */
 
 /* Training pixel picks: ray r of a step reads one Philox draw keyed by the
@@ -42,14 +50,69 @@ __kernel void gather_rgb(const int n_rays, const int pixels_per_image,
     vstore3(vload3(pixel, images), ray, rgb);
 }
 
+#if defined(LENS_OPENCV)
+#define LENS_COEFFICIENTS 5
+/* The undistorted point x of the distorted one xd, D(x) = xd, for OpenCV's
+ * radial-tangential model, c = (k1, k2, p1, p2, k3):
+ *   r2 = x^2 + y^2, g = 1 + k1 r2 + k2 r2^2 + k3 r2^3,
+ *   D(x) = (x g + 2 p1 x y + p2 (r2 + 2 x^2), y g + p1 (r2 + 2 y^2) + 2 p2 x y),
+ * by Newton from x = xd with the (symmetric) Jacobian, g' = dg / d(r2):
+ *   J_xx = g + 2 x^2 g' + 2 p1 y + 6 p2 x, J_yy = g + 2 y^2 g' + 6 p1 y + 2 p2 x,
+ *   J_xy = 2 x y g' + 2 p1 x + 2 p2 y. */
+inline real2 undistort_opencv(const real2 xd, __global const real* c)
+{
+    const real k1 = c[0], k2 = c[1], p1 = c[2], p2 = c[3], k3 = c[4];
+    real x = xd.x, y = xd.y;
+    for (int step = 0; step < LENS_ITERATIONS; ++step) {
+        const real r2 = x * x + y * y;
+        const real g = 1 + r2 * (k1 + r2 * (k2 + r2 * k3));
+        const real dg = k1 + r2 * (2 * k2 + 3 * k3 * r2);
+        const real fx = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd.x;
+        const real fy = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - xd.y;
+        const real jxx = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x;
+        const real jyy = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x;
+        const real jxy = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y;
+        const real det = jxx * jyy - jxy * jxy;
+        x -= (jyy * fx - jxy * fy) / det;
+        y -= (jxx * fy - jxy * fx) / det;
+    }
+    return (real2)(x, y);
+}
+#elif defined(LENS_FISHEYE)
+#define LENS_COEFFICIENTS 4
+/* The camera-frame direction (x right, y up, -z forward) of the distorted
+ * point xd for OpenCV's fisheye model, c = (k1, k2, k3, k4): the angle theta
+ * to the axis solves theta_d = |xd| = theta (1 + k1 t + k2 t^2 + k3 t^3 +
+ * k4 t^4), t = theta^2, by Newton from theta = theta_d; the direction is
+ * (sin(theta) xd.x / theta_d, -sin(theta) xd.y / theta_d, -cos(theta)). */
+inline real3 fisheye_direction(const real2 xd, __global const real* c)
+{
+    const real k1 = c[0], k2 = c[1], k3 = c[2], k4 = c[3];
+    const real theta_d = sqrt(xd.x * xd.x + xd.y * xd.y);
+    real theta = theta_d;
+    for (int step = 0; step < LENS_ITERATIONS; ++step) {
+        const real t = theta * theta;
+        const real f = theta * (1 + t * (k1 + t * (k2 + t * (k3 + t * k4)))) - theta_d;
+        const real slope = 1 + t * (3 * k1 + t * (5 * k2 + t * (7 * k3 + t * 9 * k4)));
+        theta -= f / slope;
+    }
+    const real s = theta_d > 0 ? sin(theta) / theta_d : (real)1;
+    return (real3)(s * xd.x, -s * xd.y, -cos(theta));
+}
+#endif
+
 /* Origin and unit direction of each pixel's ray (see the top of the file).
  * cam_to_world: real [N_img, 4, 4]; intrinsics: real [N_img, 4] (fx, fy, cx,
- * cy); origins, directions: real [R, 3]. */
+ * cy); distortion (lens builds only): real [N_img, LENS_COEFFICIENTS];
+ * origins, directions: real [R, 3]. */
 __kernel void rays_from_pixels(const int n_rays, const int width,
                                __global const int* image_index,
                                __global const int* pixel_index,
                                __global const real* cam_to_world,
                                __global const real* intrinsics,
+#ifdef LENS_COEFFICIENTS
+                               __global const real* distortion,
+#endif
                                __global real* origins,
                                __global real* directions)
 {
@@ -60,7 +123,16 @@ __kernel void rays_from_pixels(const int n_rays, const int width,
     const real4 k = vload4(image, intrinsics);
     const real u = (real)(pixel % width) + (real)0.5;
     const real v = (real)(pixel / width) + (real)0.5;
+#if defined(LENS_OPENCV)
+    const real2 x = undistort_opencv((real2)((u - k.z) / k.x, (v - k.w) / k.y),
+                                     distortion + LENS_COEFFICIENTS * image);
+    const real3 d_cam = (real3)(x.x, -x.y, -1);
+#elif defined(LENS_FISHEYE)
+    const real3 d_cam = fisheye_direction((real2)((u - k.z) / k.x, (v - k.w) / k.y),
+                                          distortion + LENS_COEFFICIENTS * image);
+#else
     const real3 d_cam = (real3)((u - k.z) / k.x, -(v - k.w) / k.y, -1);
+#endif
     __global const real* pose = cam_to_world + 16 * image;
     const real4 row0 = vload4(0, pose), row1 = vload4(1, pose),
                 row2 = vload4(2, pose);

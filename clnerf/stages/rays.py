@@ -9,6 +9,11 @@ centre::
     d_cam = ((u + 1/2 - cx) / fx, -(v + 1/2 - cy) / fy, -1)
     d = R d_cam / |R d_cam|,  o = t,   cam_to_world = [[R, t], [0, 1]]
 
+A stage built for a distorting lens (``Rays(rt, dtype, lens="opencv")`` or
+``"fisheye"``) takes each image's distortion coefficients and makes d_cam by
+inverting the lens per pixel (:mod:`clnerf.data.lens`: the models, the
+float64 twin of the kernel's Newton iterations and their convergence bound).
+
 Every method only enqueues work and accepts preallocated outputs (``out=``).
 """
 
@@ -17,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 import pyopencl.cltypes as cltypes
 
+from ..data.lens import COEFFICIENTS, LENS_ITERATIONS, LENS_MODELS, PINHOLE
 from .buffers import output
 from .stage import Stage
 
@@ -42,10 +48,31 @@ def check_int32(**arrays):
             raise TypeError(f"{name} has dtype {arr.dtype}, expected int32")
 
 
+def lens_defines(lens: str) -> dict:
+    """The build defines of the ray kernel for a lens model: none for a
+    pinhole (the kernel builds as it always has), else LENS_OPENCV or
+    LENS_FISHEYE and the Newton step count."""
+    if lens not in LENS_MODELS:
+        raise ValueError(f"unknown lens model {lens!r}: choose from {', '.join(LENS_MODELS)}")
+    if lens == PINHOLE:
+        return {}
+    return {f"LENS_{lens.upper()}": True, "LENS_ITERATIONS": LENS_ITERATIONS}
+
+
 class Rays(Stage):
-    """Kernels of ``rays.cl``; see the module docstring for the camera model."""
+    """Kernels of ``rays.cl``; see the module docstring for the camera model.
+
+    Args:
+        lens: the camera's lens model (pinhole, opencv or fisheye): which
+            ray kernel :meth:`from_pixels` runs.
+        other arguments: as :class:`Stage`.
+    """
 
     kernel_file = "rays.cl"
+
+    def __init__(self, rt=None, dtype=np.float32, source=None, lens: str = PINHOLE, **defines):
+        super().__init__(rt, dtype, source, **lens_defines(lens), **defines)
+        self.lens = lens
 
     def pick_pixels(self, n_rays: int, n_images: int, pixels_per_image: int,
                     seed: int, step: int, out=None):
@@ -88,15 +115,18 @@ class Rays(Stage):
         return rgb
 
     def from_pixels(self, image_index, pixel_index, cam_to_world, intrinsics,
-                    width: int, out=None):
+                    width: int, distortion=None, out=None):
         """Origins and unit directions of the rays through the given pixels.
 
         image_index, pixel_index: int32 [R]; cam_to_world: real [N_img, 4, 4];
-        intrinsics: real [N_img, 4] (fx, fy, cx, cy).
+        intrinsics: real [N_img, 4] (fx, fy, cx, cy); distortion: real
+        [N_img, C], the lens's C coefficients per image (see
+        :mod:`clnerf.data.lens`), exactly when the stage has a distorting lens.
         Returns (origins, directions), real [R, 3] each.
         """
         self.check_dtype(cam_to_world=cam_to_world, intrinsics=intrinsics)
         check_int32(image_index=image_index, pixel_index=pixel_index)
+        lens_arguments = self._distortion_arguments(distortion, cam_to_world.shape[0])
         n_rays = image_index.shape[0]
         origins, directions = out or (None, None)
         # origins, directions: real [R, 3]
@@ -104,8 +134,26 @@ class Rays(Stage):
         directions = output(self.rt, directions, (n_rays, 3), self.dtype, "directions")
         self.rt.launch(self.kernel("rays_from_pixels"), n_rays, LOCAL_SIZE,
                        np.int32(n_rays), np.int32(width), image_index,
-                       pixel_index, cam_to_world, intrinsics, origins, directions)
+                       pixel_index, cam_to_world, intrinsics, *lens_arguments,
+                       origins, directions)
         return origins, directions
+
+    def _distortion_arguments(self, distortion, n_images: int) -> tuple:
+        """The kernel's distortion argument (none for a pinhole), checked."""
+        width = len(COEFFICIENTS[self.lens])
+        if self.lens == PINHOLE:
+            if distortion is not None:
+                raise ValueError("from_pixels: distortion given to a pinhole ray stage "
+                                 "(build it with lens='opencv' or 'fisheye')")
+            return ()
+        if distortion is None:
+            raise ValueError(f"from_pixels: the {self.lens} lens needs distortion "
+                             f"[{n_images}, {width}]")
+        self.check_dtype(distortion=distortion)
+        if tuple(distortion.shape) != (n_images, width):
+            raise ValueError(f"from_pixels: distortion has shape {tuple(distortion.shape)}, "
+                             f"expected [{n_images}, {width}] for the {self.lens} lens")
+        return (distortion,)
 
     def clip_to_box(self, origins, directions, aabb, near: float, far: float,
                     out=None):
