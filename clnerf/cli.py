@@ -160,7 +160,8 @@ def cmd_train(args) -> int:
                  "background": [float(v) for v in background], "split_rule": dataset.split_rule}
     log(f"clnerf: {dataset.name} ({dataset.source}): {dataset.train.num_views} training and "
         f"{dataset.test.num_views} held-out views ({dataset.split_rule}), "
-        f"{dataset.height}x{dataset.width}")
+        f"{dataset.height}x{dataset.width}"
+        + ("" if dataset.train.lens == "pinhole" else f", {dataset.train.lens} lens distortion"))
     log(f"clnerf: model {config.model} on {rt.device.name.strip()}, writing {out}")
     run = Run(rt, dataset, config, out, data_info, resume)
     (out / "config.json").write_text(json.dumps(run.run_record(), indent=2) + "\n")
@@ -254,20 +255,22 @@ def cmd_render(args) -> int:
 
     model = load_saved_model(Runtime(args.device), args.checkpoint)
     camera = model.scene["camera"]
-    if args.orbit:
+    if args.orbit:  # through a pinhole: the undistorted scene
         poses = orbit_poses(camera, args.orbit)
         intrinsics = np.tile(np.float32(camera["intrinsics"]), (args.orbit, 1))
+        lenses = [("pinhole", None)] * args.orbit
     else:
-        poses, intrinsics = cameras_from_file(Path(args.poses), camera,
-                                              model.run["data"]["downscale"])
+        poses, intrinsics, lenses = cameras_from_file(Path(args.poses), camera,
+                                                      model.run["data"]["downscale"])
     renderer = model.renderer()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     frames = []
-    for k, (pose, intr) in enumerate(tqdm(list(zip(poses, intrinsics)), unit="view",
-                                          disable=args.quiet, leave=False)):
+    for k, (pose, intr, lens) in enumerate(tqdm(list(zip(poses, intrinsics, lenses)),
+                                                unit="view", disable=args.quiet, leave=False)):
         image = to_uint8(render_image(renderer, pose, intr, camera["height"], camera["width"],
-                                      model.background)["color"])
+                                      model.background, lens=lens[0],
+                                      distortion=lens[1])["color"])
         iio.imwrite(out / f"{k:04d}.png", image)
         frames.append(image)
     if args.video:
@@ -278,6 +281,23 @@ def cmd_render(args) -> int:
             iio.imwrite(video, np.stack(frames), fps=args.fps)
     print(json.dumps({"views": len(frames), "out": str(out),
                       "video": None if not args.video else str(args.video)}))
+    return 0
+
+
+def cmd_poses(args) -> int:
+    """Camera poses of a folder of photos by structure from motion."""
+    from .data.sfm import estimate_poses
+
+    out = Path(args.out)
+    transforms = out / "transforms.json"
+    if transforms.exists() and not args.force:
+        raise UsageError(f"{transforms} exists: pass --force to replace it")
+    log = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    summary = estimate_poses(Path(args.photos), out, camera_model=args.camera_model,
+                             matcher=args.matcher, progress=not args.quiet, log=log)
+    log(f"clnerf poses: registered {summary['registered']} of {summary['photos']} photos; "
+        f"train with: clnerf train {out}")
+    print(json.dumps(summary))
     return 0
 
 
@@ -296,7 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train a radiance field",
                            description="Train a radiance field. Without DATA: the built-in scene.")
     train.add_argument("data", nargs="?", default=None,
-                       help="Blender/NeRF-synthetic folder, transforms.json, or tiny-NeRF .npz")
+                       help="Blender/NeRF-synthetic folder, transforms.json, LLFF folder "
+                            "(poses_bounds.npy), COLMAP folder (sparse/0, images), or "
+                            "tiny-NeRF .npz")
     train.add_argument("--out", help="run folder (checkpoint, metrics, plot, renders); default "
                                       f"a new {RUNS_FOLDER}/<data name> (-2, -3, ... if taken)")
     budget = train.add_mutually_exclusive_group()
@@ -350,10 +372,28 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--fps", type=positive_float, default=24.0)
     render.set_defaults(func=cmd_render)
 
+    from .data.sfm import CAMERA_MODELS, MATCHERS
+
+    poses = sub.add_parser(
+        "poses", help="camera poses of photos by structure from motion (pycolmap, on the CPU)",
+        description="Structure from motion on the CPU (COLMAP through pycolmap): writes "
+                    "OUT/transforms.json, which clnerf train and instant-ngp read.")
+    poses.add_argument("photos", help="folder of photos (.png, .jpg), all of one size")
+    poses.add_argument("--out", required=True,
+                       help="dataset folder for transforms.json (and colmap/, images link)")
+    poses.add_argument("--camera-model", choices=CAMERA_MODELS, default="OPENCV",
+                       help="the lens model to fit (default OPENCV: k1, k2, p1, p2)")
+    poses.add_argument("--matcher", choices=MATCHERS, default="exhaustive",
+                       help="match every pair of photos (default), or neighbours in name "
+                            "order (video frames)")
+    poses.add_argument("--force", action="store_true", help="replace an existing transforms.json")
+    poses.set_defaults(func=cmd_poses)
+
     for p in (train, evaluate, render):
         p.add_argument("--device", help="OpenCL device: P:D indices or a name substring")
         p.add_argument("--allow-outside", action="store_true",
                        help="accept image paths outside the dataset folder")
+    for p in (train, evaluate, render, poses):
         p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
 
     # `clnerf bench`: the benchmark tool (clnerf/bench/, also tools/bench.py)

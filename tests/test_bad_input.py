@@ -366,6 +366,17 @@ CHECKPOINT_CASES = {
     "no scene": (run_edit(lambda run: run.pop("scene")), ["run.scene", "expected an object"]),
     "scene without a camera": (run_edit(lambda run: run["scene"].pop("camera")),
                                ["run.scene", "missing field 'camera'"]),
+    "unknown lens": (run_edit(set_in("scene", "camera", "lens", "anamorphic")),
+                     ["run.scene.camera.lens", "one of", "fisheye"]),
+    "distortion not a list": (run_edit(set_in("scene", "camera", "distortion", 0.1)),
+                              ["run.scene.camera.distortion", "a list of numbers"]),
+    "non-finite distortion": (run_edit(set_in("scene", "camera", "distortion", [0.1, "x"])),
+                              ["run.scene.camera.distortion[1]", "a finite number"]),
+    "coefficients of another lens": (
+        run_edit(lambda run: run["scene"]["camera"].update(lens="opencv", distortion=[0.1] * 4)),
+        ["run.scene.camera.distortion", "5 coefficients for the opencv lens", "k1, k2, p1"]),
+    "coefficients for a pinhole": (run_edit(set_in("scene", "camera", "distortion", [0.1])),
+                                   ["run.scene.camera.distortion", "[] for a pinhole"]),
     "empty box": (run_edit(set_in("scene", "aabb", [0, 0, 0, 0, 0, 0])), ["run.scene.aabb"]),
     "far before near": (run_edit(lambda run: run["scene"].update(near=run["scene"]["far"] + 1)),
                         ["run.scene.far", "a number > near"]),
@@ -380,6 +391,12 @@ CHECKPOINT_CASES = {
 def test_bad_checkpoint_is_a_data_error(trained, tmp_path, capsys, change, fragments):
     path = rewritten(trained, tmp_path, change)
     fails(capsys, ["eval", path, "--quiet"], 2, "clnerf: error:", str(path), *fragments)
+
+
+def test_a_run_record_from_before_lens_support_reads_as_a_pinhole(trained, tmp_path, capsys):
+    path = rewritten(trained, tmp_path, run_edit(
+        lambda run: [run["scene"]["camera"].pop(key) for key in ("lens", "distortion")]))
+    assert main(["eval", str(path), "--quiet", "--views", "6"]) == 0
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ lego scene when ../shared is present.
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -530,15 +531,54 @@ def test_dotdot_that_stays_inside_the_folder_is_fine(tmp_path, rng):
     assert load_dataset(tmp_path).train.num_views == 1
 
 
-def test_fisheye_cameras_are_refused(tmp_path, rng):
-    write_ngp(tmp_path, random_rgba(rng, 2), fl_x=8.0, camera_model="OPENCV_FISHEYE")
-    assert_data_error("transforms.json", "OPENCV_FISHEYE", call=lambda: load_dataset(tmp_path))
+def test_ngp_lens_distortion_is_used_without_a_warning(tmp_path, rng):
+    write_ngp(tmp_path, random_rgba(rng, 9), fl_x=8.0, k1=-0.1, k2=0.02, p1=1e-3, p2=-2e-3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        data = load_dataset(str(tmp_path))
+    assert data.train.lens == data.test.lens == "opencv"
+    np.testing.assert_allclose(data.train.distortion, [[-0.1, 0.02, 1e-3, -2e-3, 0.0]] * 7,
+                               rtol=1e-6)
 
 
-def test_lens_distortion_is_ignored_with_a_warning(tmp_path, rng):
-    write_ngp(tmp_path, random_rgba(rng, 2), fl_x=8.0, camera_model="OPENCV", k1=0.1, p2=0.0)
-    with pytest.warns(UserWarning, match="k1"):
-        load_dataset(str(tmp_path))
+def test_nerfstudio_per_frame_distortion_overrides_the_top_level(tmp_path, rng):
+    fields = [{}, {"k1": 0.05, "k3": 0.01}, {"k1": 0.0}]
+    write_ngp(tmp_path, random_rgba(rng, 3), fields, fl_x=8.0, camera_model="OPENCV", k1=-0.1)
+    data = load_dataset(tmp_path)
+    np.testing.assert_allclose(data.train.distortion, [[0.05, 0, 0, 0, 0.01], [0.0] * 5])
+    np.testing.assert_allclose(data.test.distortion, [[-0.1, 0, 0, 0, 0]])
+
+
+@pytest.mark.parametrize("fisheye", [{"camera_model": "OPENCV_FISHEYE"}, {"is_fisheye": True}],
+                         ids=["nerfstudio", "instant-ngp"])
+def test_fisheye_lens(tmp_path, rng, fisheye):
+    write_ngp(tmp_path, random_rgba(rng, 2), fl_x=8.0, k1=0.05, k2=-0.01, k3=0.002, k4=-1e-4,
+              **fisheye)
+    data = load_dataset(tmp_path)
+    assert data.train.lens == "fisheye"
+    np.testing.assert_allclose(data.train.distortion, [[0.05, -0.01, 0.002, -1e-4]])
+
+
+def test_pinhole_camera_models_have_no_lens(tmp_path, rng):
+    write_ngp(tmp_path, random_rgba(rng, 2), fl_x=8.0, camera_model="OPENCV", k1=0.0)
+    data = load_dataset(tmp_path)
+    assert data.train.lens == "pinhole" and data.train.distortion is None
+
+
+@pytest.mark.parametrize("fields, patterns", [
+    ({"camera_model": "EQUIRECTANGULAR"}, ["camera_model 'EQUIRECTANGULAR' is not supported",
+                                           "OPENCV_FISHEYE"]),
+    ({"k4": 0.01}, ["frames[0]: k4 is 0.01", "belongs to the fisheye model"]),
+    ({"is_fisheye": True, "p1": 0.01}, ["frames[0]: p1 is 0.01", "fisheye model", "k1..k4"]),
+    ({"is_fisheye": "yes"}, ["is_fisheye: expected true or false"]),
+    ({"k1": "strong"}, ["k1: expected a finite number"]),
+    ({"k1": -0.9}, ["the opencv lens distortion (k1 -0.9", "cannot be inverted over the 8x8",
+                    "folds over"]),
+], ids=["equirectangular", "k4 in a perspective lens", "p1 in a fisheye", "is_fisheye not a bool",
+        "k1 not a number", "lens folding inside the image"])
+def test_bad_lens_fields(tmp_path, rng, fields, patterns):
+    write_ngp(tmp_path, random_rgba(rng, 2), fl_x=8.0, **fields)
+    assert_data_error("transforms.json", *patterns, call=lambda: load_dataset(tmp_path))
 
 
 def test_a_single_view_cannot_be_split(tmp_path, rng):

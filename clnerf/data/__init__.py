@@ -7,6 +7,10 @@
   a test split only: Blender / NeRF-synthetic (:mod:`clnerf.data.blender`);
 - a folder with ``transforms.json``, or that file: instant-ngp or nerfstudio
   (:mod:`clnerf.data.ngp`);
+- a folder with ``poses_bounds.npy``, or that file: LLFF (:mod:`clnerf.data.llff`);
+- a folder with a COLMAP model (``sparse/0/``, ``sparse/`` or the folder
+  itself holding ``cameras`` and ``images``, ``.bin`` or ``.txt``) and the
+  photos in ``images/``, or the model folder: COLMAP (:mod:`clnerf.data.colmap`);
 - a ``.npz`` file: tiny-NeRF (:mod:`clnerf.data.npz`);
 - None: the built-in procedural scene (:mod:`clnerf.data.builtin`), so that
   training works with no download.
@@ -22,6 +26,7 @@ import numpy as np
 from ..errors import DataError, UsageError
 from .blender import TEST_FILES, TRAIN_FILE, is_blender_folder, load_blender
 from .builtin import load_builtin
+from .colmap import find_model, load_colmap
 from .dataset import (
     EVERY_8TH_HELD_OUT,
     OWN_TEST_SPLIT,
@@ -30,6 +35,7 @@ from .dataset import (
     Downscale,
     Split,
 )
+from .llff import POSES_BOUNDS, is_llff_folder, load_llff
 from .ngp import TRANSFORMS_FILE, load_ngp
 from .npz import load_npz
 
@@ -37,7 +43,9 @@ __all__ = ["Dataset", "Split", "SPLITS", "load_dataset", "OWN_TEST_SPLIT", "EVER
 
 EXPECTED = (
     f"expected a Blender / NeRF-synthetic folder (with {TRAIN_FILE}), an instant-ngp / "
-    f"nerfstudio folder or file ({TRANSFORMS_FILE}), or a tiny-NeRF .npz file"
+    f"nerfstudio folder or file ({TRANSFORMS_FILE}), an LLFF folder ({POSES_BOUNDS}), a "
+    "COLMAP folder (sparse/0/ with cameras and images .bin or .txt, photos in images/), "
+    "or a tiny-NeRF .npz file"
 )
 
 
@@ -56,10 +64,12 @@ def load_dataset(
 
     Args:
         path: a dataset folder, a ``transforms.json`` / ``transforms_train.json``
-            file, a ``.npz`` file, or None for the built-in scene.
+            / ``poses_bounds.npy`` file, a ``.npz`` file, or None for the
+            built-in scene.
         downscale: integer factor K; images are area-averaged over K x K
             blocks (premultiplied, then composited) and intrinsics divided by
-            K. K must divide the image size.
+            K. K must divide the image size. LLFF and COLMAP folders read
+            ``images_K/`` where there is one (:mod:`clnerf.data.photos`).
         background: RGB in [0, 1] that transparent pixels are composited onto.
         size: (H, W) to downscale to instead of ``downscale``: the factor is
             read off the images (it must be an integer).
@@ -89,6 +99,8 @@ def load_dataset(
         return load_npz(path, scale, background, splits)
     if path.name in (TRAIN_FILE, *TEST_FILES):
         return load_blender(path.parent, scale, background, allow_outside, progress, splits)
+    if path.name == POSES_BOUNDS:
+        return load_llff(path.parent, scale, background, progress, splits)
     if path.suffix.lower() == ".json":
         return load_ngp(path, scale, background, allow_outside, progress, splits)
     raise DataError(f"{path}: unknown kind of file: {EXPECTED}")
@@ -102,9 +114,15 @@ def _load_folder(
     if (folder / TRANSFORMS_FILE).is_file():
         return load_ngp(folder / TRANSFORMS_FILE, scale, background, allow_outside, progress,
                         splits)
+    if is_llff_folder(folder):
+        return load_llff(folder, scale, background, progress, splits)
+    model = find_model(folder)
+    if model is not None:
+        return load_colmap(folder, model, scale, background, progress, splits)
     if not any(folder.iterdir()):
         raise DataError(f"{folder}: the folder is empty: {EXPECTED}")
-    raise DataError(f"{folder}: no {TRAIN_FILE} or {TRANSFORMS_FILE} in this folder: {EXPECTED}")
+    raise DataError(f"{folder}: no {TRAIN_FILE}, {TRANSFORMS_FILE}, {POSES_BOUNDS} or COLMAP "
+                    f"model in this folder: {EXPECTED}")
 
 
 def _checked_scale(downscale, size) -> Downscale:

@@ -13,6 +13,8 @@ vectorised over the rays of a view; each pixel averages its 2x2 sub-pixels
 (premultiplied, like the area downscale of image files). Cameras sit on a
 Fibonacci spiral over the upper hemisphere at distance 4, looking at the
 origin with NeRF-synthetic's field of view. Every 8th view is held out.
+A lens (model and coefficients, :mod:`clnerf.data.lens`) renders the views
+through that distortion instead of a pinhole, for tests of distorted cameras.
 
 Vectors here are component-major float32 [3, R] (x, y, z rows over R rays or
 points): numpy runs row-wise arithmetic on them several times faster than on
@@ -38,6 +40,7 @@ from .dataset import (
     holdout_indices,
 )
 from .images import block_mean, composite
+from .lens import PINHOLE, camera_directions as lens_directions, combined_lens
 
 NUM_VIEWS = 100
 IMAGE_SIZE = 100  # pixels, square
@@ -198,10 +201,11 @@ class Solid:
         return t
 
 
-def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
+def load_builtin(seed: int, scale: Downscale, background, splits,
+                 lens: tuple[str, tuple] = (PINHOLE, ())) -> Dataset:
     """The built-in scene for ``seed``: 100 views of 100x100 pixels (divided
-    by the downscale), composited onto ``background``; only the views of
-    ``splits`` are rendered."""
+    by the downscale), composited onto ``background``, seen through ``lens``
+    (model, coefficients); only the views of ``splits`` are rendered."""
     downscale = scale.factor_for(IMAGE_SIZE, IMAGE_SIZE, "the built-in scene")
     solids = still_life(np.random.default_rng(seed))
     indices = holdout_indices(NUM_VIEWS, "the built-in scene")
@@ -209,8 +213,9 @@ def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
     poses = hemisphere_cameras(NUM_VIEWS, CAMERA_DISTANCE)
     focal = focal_from_angle(CAMERA_ANGLE, IMAGE_SIZE)
     premultiplied, alpha = render(solids, poses[rendered], focal, IMAGE_SIZE,
-                                  SUPERSAMPLING * downscale)
+                                  SUPERSAMPLING * downscale, lens)
     intrinsics = np.float32([focal, focal, IMAGE_SIZE / 2, IMAGE_SIZE / 2]) / downscale
+    lens_model, distortion = combined_lens([lens] * rendered.size, "the built-in scene")
     views = Split(
         images=np.stack(
             [composite(colour, cover, background) for colour, cover in zip(premultiplied, alpha)]
@@ -219,6 +224,8 @@ def load_builtin(seed: int, scale: Downscale, background, splits) -> Dataset:
         poses=poses[rendered],
         intrinsics=np.tile(intrinsics, (rendered.size, 1)),
         names=[f"view_{index:03d}" for index in rendered],
+        lens=lens_model,
+        distortion=distortion,
     )
     aabb_min, aabb_max = cube(np.zeros(3), HALF_SIZE)
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
@@ -307,12 +314,14 @@ def hemisphere_cameras(num_views: int, distance: float) -> np.ndarray:
     return look_at(eyes, np.zeros(3))
 
 
-def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, factor: int):
+def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, factor: int,
+           lens: tuple[str, tuple] = (PINHOLE, ())):
     """Premultiplied colour float32 [N, s, s, 3] and alpha [N, s, s] of
     ``size`` x ``size`` views, s = size * SUPERSAMPLING / factor: rays through
-    the centres of the sub-pixels, averaged over factor x factor blocks."""
+    the centres of the sub-pixels (and the ``lens``), averaged over factor x
+    factor blocks."""
     fine = size * SUPERSAMPLING
-    camera_rays = camera_directions(focal * SUPERSAMPLING, fine)  # [3, fine * fine]
+    camera_rays = camera_directions(focal * SUPERSAMPLING, fine, lens)  # [3, fine * fine]
     colours, alphas = [], []
     for pose in poses:
         colour, alpha = shade(solids, pose[:3, 3:], pose[:3, :3] @ camera_rays)
@@ -321,13 +330,13 @@ def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, fact
     return np.stack(colours), np.stack(alphas)
 
 
-def camera_directions(focal: float, size: int) -> np.ndarray:
+def camera_directions(focal: float, size: int, lens: tuple[str, tuple] = (PINHOLE, ())):
     """Unit ray directions float32 [3, size * size] in the camera frame
-    through the pixel centres of a size x size image, row by row."""
+    through the pixel centres of a size x size image, row by row, through
+    ``lens`` (model, coefficients)."""
     centres = (np.arange(size) + 0.5 - size / 2) / focal
-    u, v = np.meshgrid(centres, -centres)
-    directions = np.stack([u.ravel(), v.ravel(), -np.ones(size * size)])
-    return (directions / np.linalg.norm(directions, axis=0)).astype(np.float32)
+    x, y = np.meshgrid(centres, centres)  # distorted normalized coordinates, y down
+    return lens_directions(*lens, x.ravel(), y.ravel()).T.astype(np.float32)
 
 
 def shade(solids: list[Solid], origin: np.ndarray, directions: np.ndarray):

@@ -115,3 +115,33 @@ def _tan_half_fov(intrinsics: np.ndarray, width: int, height: int) -> np.ndarray
 
 def _normalise(vectors: np.ndarray) -> np.ndarray:
     return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def box_from_depth_bounds(poses: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
+                          depth_bounds: np.ndarray):
+    """The scene box (aabb_min, aabb_max, float32 [3]) of views whose
+    content lies between known depths: the smallest box holding every
+    view's frustum between its near and far depth (``depth_bounds`` float
+    [N, 2], along the camera's -z axis), i.e. the 8 points where the rays
+    through the image corners reach those depths."""
+    fx, fy, cx, cy = np.asarray(intrinsics, np.float64).T
+    corners = []
+    for u, v in ((0, 0), (width, 0), (0, height), (width, height)):
+        # camera-frame direction of the corner, scaled to depth 1: [N, 3]
+        corners.append(np.stack([(u - cx) / fx, -(v - cy) / fy, -np.ones_like(fx)], axis=1))
+    rays = np.stack(corners, axis=1)  # [N, 4, 3]
+    depths = np.asarray(depth_bounds, np.float64)[:, None, :, None]  # [N, 1, 2, 1]
+    points = rays[:, :, None, :] * depths  # [N, 4, 2, 3] in camera frames
+    rotation, origin = poses[:, None, None, :3, :3].astype(np.float64), poses[:, :3, 3]
+    world = (rotation @ points[..., None])[..., 0] + origin[:, None, None, :]
+    world = world.reshape(-1, 3)
+    return world.min(axis=0).astype(np.float32), world.max(axis=0).astype(np.float32)
+
+
+def far_for_depth(depth: float, intrinsics: np.ndarray, width: int, height: int) -> float:
+    """The ray distance at which the ray through the farthest image corner
+    (of any view) reaches ``depth`` along its camera's axis."""
+    fx, fy, cx, cy = np.asarray(intrinsics, np.float64).T
+    across = np.maximum(np.abs(cx), np.abs(width - cx)) / fx
+    down = np.maximum(np.abs(cy), np.abs(height - cy)) / fy
+    return float(depth * np.sqrt(1 + across**2 + down**2).max())

@@ -8,6 +8,9 @@ Conventions shared by every loader:
   plane; its centre is (j + 0.5, i + 0.5). The camera-frame direction through
   image point (u, v) is ((u - cx) / fx, -(v - cy) / fy, -1). Under this
   convention an area downscale by K divides fx, fy, cx and cy by exactly K.
+  A lens with distortion (:mod:`clnerf.data.lens`) maps the undistorted
+  point to the distorted one in normalized coordinates, so its coefficients
+  hold at every downscale.
 - Colours are display (sRGB-encoded) values in [0, 1], already composited
   onto :attr:`Dataset.background`; ``alpha`` keeps the coverage so that a
   trainer can composite onto another colour (``rgb + (1 - alpha) * (new -
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import DataError
+from .lens import PINHOLE
 
 SPLITS = ("train", "test")  # the splits of a Dataset, in the order loaders read them
 OWN_TEST_SPLIT = "own test split"
@@ -30,13 +34,20 @@ HOLDOUT_STRIDE = 8
 
 @dataclass
 class Split:
-    """The views of one split, all of the same size."""
+    """The views of one split, all of the same size and lens model."""
 
     images: np.ndarray  # float32 [N, H, W, 3] in [0, 1], composited onto the background
     alpha: np.ndarray | None  # float32 [N, H, W] in [0, 1]; None when no image had alpha
     poses: np.ndarray  # float32 [N, 4, 4] camera-to-world, OpenGL convention
     intrinsics: np.ndarray  # float32 [N, 4] (fx, fy, cx, cy) in pixels
     names: list[str]  # one per view: the image file as the dataset names it, or "view_007"
+    lens: str = PINHOLE  # the lens model of every view: pinhole, opencv or fisheye
+    # float32 [N, C]: each view's lens coefficients (clnerf.data.lens.COEFFICIENTS
+    # [lens]: opencv k1, k2, p1, p2, k3; fisheye k1..k4); None for a pinhole
+    distortion: np.ndarray | None = None
+    # float32 [N, 2]: (near, far) depth along each camera's axis (-z) that the
+    # view's content spans, where the data gives it (LLFF's poses_bounds.npy); else None
+    depth_bounds: np.ndarray | None = None
 
     @property
     def num_views(self) -> int:
@@ -58,6 +69,9 @@ class Split:
             poses=self.poses[indices],
             intrinsics=self.intrinsics[indices],
             names=[self.names[i] for i in indices],
+            lens=self.lens,
+            distortion=None if self.distortion is None else self.distortion[indices],
+            depth_bounds=None if self.depth_bounds is None else self.depth_bounds[indices],
         )
 
 
@@ -80,6 +94,9 @@ class Dataset:
     near: float  # no ray needs samples closer to its camera than this
     far: float  # nor farther than this
     background: np.ndarray  # float32 [3], the colour the images were composited onto
+    # float32 [P, 3]: world positions of the scene points structure from motion
+    # found (a COLMAP model's points3D), where the data has them; else None
+    points: np.ndarray | None = None
 
     def split(self, name: str) -> Split:
         """The split ``name`` ("train" or "test"); it must have been loaded."""

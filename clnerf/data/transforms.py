@@ -8,6 +8,13 @@ come from the fields below, per frame or at the top level (a frame's own
 value wins): ``fl_x``/``fl_y`` in pixels or ``camera_angle_x``/``_y`` in
 radians, ``cx``/``cy`` (default: the image centre) and ``w``/``h`` (checked
 against the image when given).
+
+Lens distortion, as instant-ngp and nerfstudio write it (same places, same
+precedence): ``k1, k2, k3, p1, p2`` of OpenCV's radial-tangential model, or
+``k1..k4`` of its fisheye model when ``camera_model`` is ``OPENCV_FISHEYE``
+or ``is_fisheye`` is true (absent coefficients are 0). The rays go through
+the lens (:mod:`clnerf.data.lens`); a lens that cannot be inverted over the
+image is refused.
 """
 
 from __future__ import annotations
@@ -15,7 +22,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,13 +31,17 @@ from ..errors import DataError
 from .cameras import focal_from_angle
 from .dataset import SPLITS, Downscale, Split, holdout_indices
 from .images import image_size, load_views
+from .lens import COEFFICIENTS, FISHEYE, OPENCV, check_lens, combined_lens
 
 POSITIVE_FIELDS = ("fl_x", "fl_y", "w", "h")
 ANGLE_FIELDS = ("camera_angle_x", "camera_angle_y")
-FINITE_FIELDS = ("cx", "cy")
-CAMERA_FIELDS = POSITIVE_FIELDS + ANGLE_FIELDS + FINITE_FIELDS
 DISTORTION_FIELDS = ("k1", "k2", "k3", "k4", "p1", "p2")
-UNSUPPORTED_CAMERA_MODELS = ("OPENCV_FISHEYE", "FISHEYE624", "EQUIRECTANGULAR")
+FINITE_FIELDS = ("cx", "cy") + DISTORTION_FIELDS
+CAMERA_FIELDS = POSITIVE_FIELDS + ANGLE_FIELDS + FINITE_FIELDS
+# nerfstudio's camera_model values of the lenses clnerf models
+PERSPECTIVE_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+FISHEYE_CAMERA_MODELS = ("OPENCV_FISHEYE",)
+CAMERA_MODELS = PERSPECTIVE_CAMERA_MODELS + FISHEYE_CAMERA_MODELS
 BOTTOM_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
@@ -42,8 +52,10 @@ class Frame:
     image: Path  # the image file, resolved
     name: str  # file_path as the transforms file writes it
     pose: np.ndarray  # float32 [4, 4] camera-to-world
-    camera: dict[str, float]  # its intrinsics fields, top-level ones merged in
+    camera: dict  # its intrinsics and lens fields, top-level ones merged in
     where: str  # "<file>: frames[i]", for messages
+    source: Path  # the transforms file
+    lens: tuple[str, tuple[float, ...]]  # (lens model, coefficients): see lens_from_fields
 
 
 def read_json(path: Path) -> dict:
@@ -68,7 +80,6 @@ def read_json(path: Path) -> dict:
 def read_frames(path: Path, document: dict, allow_outside: bool) -> list[Frame]:
     """The frames of the transforms ``document`` read from ``path``, each
     with its image located and its pose and intrinsics fields checked."""
-    _check_camera_model(path, document)
     top_level = camera_fields(document, f"{path}: ")
     frames = document.get("frames")
     if frames is None:
@@ -127,13 +138,19 @@ def load_split(
     images, alpha, (height, width) = load_views(
         [frame.image for frame in frames], factor, background, description, progress
     )
-    intrinsics = np.array([intrinsics_of(frame, width, height) for frame in frames]) / factor
+    intrinsics = (np.array([intrinsics_of(frame, width, height) for frame in frames])
+                  / factor).astype(np.float32)
+    source = str(frames[0].source)
+    lens, distortion = combined_lens([frame.lens for frame in frames], source)
+    check_lens(lens, distortion, intrinsics, images.shape[2], images.shape[1], source)
     return Split(
         images=images,
         alpha=alpha,
         poses=np.stack([frame.pose for frame in frames]),
-        intrinsics=intrinsics.astype(np.float32),
+        intrinsics=intrinsics,
         names=[frame.name for frame in frames],
+        lens=lens,
+        distortion=distortion,
     )
 
 
@@ -167,6 +184,20 @@ def intrinsics_from_fields(
     fx = _focal(camera, "x", width)
     fy = _focal(camera, "y", height) if has_focal(camera, "y") else fx
     return fx, fy, camera.get("cx", 0.5 * width), camera.get("cy", 0.5 * height)
+
+
+def lens_from_fields(camera: dict, where: str) -> tuple[str, tuple[float, ...]]:
+    """(lens model, coefficients) from checked fields (:func:`camera_fields`),
+    see the module docstring; DataError for coefficients its model does not have."""
+    fisheye = camera.get("camera_model") in FISHEYE_CAMERA_MODELS or camera.get("is_fisheye")
+    model = FISHEYE if fisheye else OPENCV
+    for field in DISTORTION_FIELDS:
+        if camera.get(field) and field not in COEFFICIENTS[model]:
+            has = ("the fisheye model (camera_model OPENCV_FISHEYE or is_fisheye) has k1..k4"
+                   if fisheye else "the perspective model has k1, k2, k3, p1, p2; k4 belongs "
+                   "to the fisheye model (camera_model OPENCV_FISHEYE or is_fisheye)")
+            raise DataError(f"{where}: {field} is {camera[field]:g}, but {has}")
+    return model, tuple(float(camera.get(name, 0.0)) for name in COEFFICIENTS[model])
 
 
 def pose_matrix(value, where: str) -> np.ndarray:
@@ -218,13 +249,22 @@ def _read_frame(path: Path, index: int, entry, top_level: dict, allow_outside: b
         pose=pose_matrix(entry["transform_matrix"], f"{where}.transform_matrix"),
         camera=camera,
         where=where,
+        source=path,
+        lens=lens_from_fields(camera, where),
     )
 
 
-def camera_fields(entry: dict, prefix: str) -> dict[str, float]:
-    """The intrinsics fields present in ``entry``, each checked; ``prefix``
-    + field name says where a bad one is."""
+def camera_fields(entry: dict, prefix: str) -> dict:
+    """The intrinsics and lens fields present in ``entry``, each checked;
+    ``prefix`` + field name says where a bad one is."""
     fields = {}
+    if "camera_model" in entry:
+        fields["camera_model"] = _camera_model(entry["camera_model"], prefix + "camera_model")
+    if "is_fisheye" in entry:
+        if not isinstance(entry["is_fisheye"], bool):
+            raise DataError(f"{prefix}is_fisheye: expected true or false, "
+                            f"got {entry['is_fisheye']!r}")
+        fields["is_fisheye"] = entry["is_fisheye"]
     for field in CAMERA_FIELDS:
         if field not in entry:
             continue
@@ -279,21 +319,12 @@ def _image_path(folder: Path, file_path: str, where: str, allow_outside: bool) -
     raise DataError(f"{where}: image {file_path!r} not found (no file {tried})")
 
 
-def _check_camera_model(path: Path, document: dict) -> None:
-    """Refuse the non-pinhole camera models of nerfstudio; warn that lens
-    distortion coefficients are ignored."""
-    model = document.get("camera_model")
-    if model in UNSUPPORTED_CAMERA_MODELS:
-        raise DataError(
-            f"{path}: camera_model {model} is not supported: expected a pinhole "
-            "(perspective) camera such as PINHOLE or OPENCV"
-        )
-    distorted = [field for field in DISTORTION_FIELDS if document.get(field)]
-    if distorted:
-        warnings.warn(
-            f"{path}: lens distortion ({', '.join(distorted)}) is ignored; "
-            "undistort the images for a sharper result"
-        )
+def _camera_model(value, where: str) -> str:
+    """nerfstudio's ``camera_model``: one of the lenses clnerf models."""
+    if value not in CAMERA_MODELS:
+        raise DataError(f"{where}: camera_model {value!r} is not supported: expected one of "
+                        f"{', '.join(CAMERA_MODELS)}")
+    return value
 
 
 def _kind(value) -> str:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..data.lens import PINHOLE
 from ..stages.blocked import BLOCK, n_blocks
 from ..stages.composite import Composite
 from ..stages.rays import Rays
@@ -174,14 +175,20 @@ def balanced_chunk(n: int, chunk: int) -> int:
 
 
 def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, width: int,
-                 background, chunk: int = 8192) -> dict:
+                 background, chunk: int = 8192, lens: str = PINHOLE, distortion=None) -> dict:
     """Render one view; returns host arrays color [H, W, 3], opacity and depth [H, W].
 
-    cam_to_world: real [4, 4]; intrinsics: (fx, fy, cx, cy); background: real [3].
+    cam_to_world: real [4, 4]; intrinsics: (fx, fy, cx, cy); background: real [3];
+    lens, distortion: the view's lens model and its coefficients [C]
+    (:mod:`clnerf.data.lens`; none for a pinhole).
     Rays go in batches of :func:`balanced_chunk` (the last one padded with
     repeated pixels; each ray's result does not depend on its batch).
     """
     rt, dtype = renderer.rt, renderer.dtype
+    camera_rays = renderer.rays if lens == PINHOLE else Rays(rt, dtype, lens=lens)
+    # distortion: real [1, C], or None for a pinhole
+    lens_coefficients = None if lens == PINHOLE else rt.to_device(
+        np.asarray(distortion, dtype)[None])
     poses = rt.to_device(np.asarray(cam_to_world, dtype)[None])
     intr = rt.to_device(np.asarray(intrinsics, dtype)[None])
     bg = rt.to_device(np.asarray(background, dtype))
@@ -194,7 +201,8 @@ def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, widt
     for start in range(0, n, batch):
         stop = min(n, start + batch)
         pixels = np.arange(start, start + batch, dtype=np.int32) % n  # fixed batch size
-        o, d = renderer.rays.from_pixels(image_index, rt.to_device(pixels), poses, intr, width)
+        o, d = camera_rays.from_pixels(image_index, rt.to_device(pixels), poses, intr, width,
+                                       distortion=lens_coefficients)
         c, a, z = renderer.forward(o, d, bg)
         m = stop - start
         color[start:stop] = c.get()[:m]

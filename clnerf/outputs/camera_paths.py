@@ -9,10 +9,12 @@ from pathlib import Path
 import numpy as np
 
 from ..data.cameras import focus_point, look_at
+from ..data.lens import combined_lens
 from ..data.transforms import (
     camera_fields,
     has_focal,
     intrinsics_from_fields,
+    lens_from_fields,
     pose_matrix,
     read_json,
 )
@@ -21,8 +23,8 @@ from ..errors import DataError
 
 def orbit_camera(train) -> dict:
     """Where the training cameras stand, for orbit renders: the world up
-    (mean camera up axis), the centre they look around, radius, elevation
-    and the intrinsics of the first view."""
+    (mean camera up axis), the centre they look around, radius, elevation,
+    and the intrinsics and lens (model and coefficients) of the first view."""
     up = train.poses[:, :3, 1].mean(0)
     up = up / np.linalg.norm(up)
     eyes = train.poses[:, :3, 3].astype(np.float64)
@@ -34,7 +36,8 @@ def orbit_camera(train) -> dict:
                                                    -1, 1)).mean()))
     return {"up": up.tolist(), "centre": list(map(float, centre)), "radius": radius,
             "elevation_deg": elevation, "intrinsics": train.intrinsics[0].tolist(),
-            "height": train.height, "width": train.width}
+            "height": train.height, "width": train.width, "lens": train.lens,
+            "distortion": [] if train.distortion is None else train.distortion[0].tolist()}
 
 
 def orbit_poses(camera: dict, n_views: int) -> np.ndarray:
@@ -52,13 +55,14 @@ def orbit_poses(camera: dict, n_views: int) -> np.ndarray:
     return look_at(eyes, np.asarray(camera["centre"]), up)
 
 
-def cameras_from_file(path: Path, camera: dict, downscale: int) -> tuple[np.ndarray, np.ndarray]:
+def cameras_from_file(path: Path, camera: dict, downscale: int):
     """The cameras of the frames of the transforms file ``path``, at the
-    model's resolution: poses float32 [N, 4, 4] and intrinsics float32 [N, 4]
-    (fx, fy, cx, cy). A frame's own intrinsics fields (in the frame or at the
-    top level; in pixels of the file's ``w`` x ``h``, else of the images the
-    run was trained on, ``downscale`` times the model's size) are used where
-    the file gives them, the training camera's (``camera``, a run record's
+    model's resolution: poses float32 [N, 4, 4], intrinsics float32 [N, 4]
+    (fx, fy, cx, cy) and lenses (model, coefficients or None) [N]. A frame's
+    own intrinsics and lens fields (in the frame or at the top level; in
+    pixels of the file's ``w`` x ``h``, else of the images the run was
+    trained on, ``downscale`` times the model's size) are used where the
+    file gives them, the training camera's (``camera``, a run record's
     ``scene.camera``) elsewhere."""
     document = read_json(path)
     frames = document.get("frames")
@@ -66,7 +70,7 @@ def cameras_from_file(path: Path, camera: dict, downscale: int) -> tuple[np.ndar
         raise DataError(f"{path}: field 'frames' must be a non-empty list")
     top_level = camera_fields(document, f"{path}: ")
     height, width = camera["height"], camera["width"]
-    poses, intrinsics = [], []
+    poses, intrinsics, lenses = [], [], []
     for k, frame in enumerate(frames):
         where = f"{path}: frames[{k}]"
         if not isinstance(frame, dict):
@@ -75,9 +79,18 @@ def cameras_from_file(path: Path, camera: dict, downscale: int) -> tuple[np.ndar
         fields = {**top_level, **camera_fields(frame, f"{where}.")}
         if not has_focal(fields, "x"):
             intrinsics.append(camera["intrinsics"])
+            lenses.append((camera["lens"], tuple(camera["distortion"])))
             continue
         full_width = fields.get("w", width * downscale)
         full_height = fields.get("h", height * downscale)
         full = intrinsics_from_fields(fields, full_width, full_height, where, str(path))
         intrinsics.append(np.multiply(full, width / full_width))
-    return np.stack(poses), np.asarray(intrinsics, np.float32)
+        lenses.append(lens_from_fields(fields, where))
+    lenses = [_one_view(lens, str(path)) for lens in lenses]
+    return np.stack(poses), np.asarray(intrinsics, np.float32), lenses
+
+
+def _one_view(lens, where: str):
+    """(model, coefficients [C] or None) of one view's (model, coefficients)."""
+    model, rows = combined_lens([lens], where)
+    return model, None if rows is None else rows[0]

@@ -46,7 +46,8 @@ def evaluate_views(renderer, split, views, background, *, renders: Path | None =
 
     Args:
         renderer: a view renderer (:func:`clnerf.run.step.view_renderer`).
-        split: a :class:`clnerf.data.Split` with the ground truth.
+        split: a :class:`clnerf.data.Split` with the ground truth (each view
+            rendered through its own camera and lens).
         views: int [K], the views to evaluate, in that order.
         background: RGB [3] the split's images were composited onto.
         renders: a folder for ``NNN_<name>.png`` images (prediction left,
@@ -61,7 +62,8 @@ def evaluate_views(renderer, split, views, background, *, renders: Path | None =
     scores, ssims = {}, []
     for v in tqdm(views, unit="view", desc="evaluating", disable=not progress, leave=False):
         image = render_image(renderer, split.poses[v], split.intrinsics[v], split.height,
-                             split.width, background, EVAL_CHUNK)["color"]
+                             split.width, background, EVAL_CHUNK, split.lens,
+                             None if split.distortion is None else split.distortion[v])["color"]
         scores[split.names[v]] = psnr(image, split.images[v])
         ssims.append(ssim(image, split.images[v]))
         if renders is not None:

@@ -19,6 +19,7 @@ import math
 import types
 import typing
 
+from ..data.lens import COEFFICIENTS, LENS_MODELS, PINHOLE
 from ..errors import DataError
 from ..models import MODELS
 from ..stages.loss import LOSS_DEFINES
@@ -68,6 +69,16 @@ def vector(length: int, element):
     def check(value, where):
         if not isinstance(value, list) or len(value) != length:
             _fail(where, f"a list of {length} numbers", value)
+        for index, item in enumerate(value):
+            element(item, f"{where}[{index}]")
+    return check
+
+
+def numbers(element):
+    """A list of any length, each value passing ``element``."""
+    def check(value, where):
+        if not isinstance(value, list):
+            _fail(where, "a list of numbers", value)
         for index, item in enumerate(value):
             element(item, f"{where}[{index}]")
     return check
@@ -131,7 +142,10 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
 }
 CAMERA_RULES = {"up": vector(3, FINITE), "centre": vector(3, FINITE), "radius": POSITIVE,
                 "elevation_deg": number("a number in [-90, 90]", lambda value: abs(value) <= 90),
-                "intrinsics": vector(4, FINITE), "height": integer(1), "width": integer(1)}
+                "intrinsics": vector(4, FINITE), "height": integer(1), "width": integer(1),
+                "lens": one_of(LENS_MODELS), "distortion": numbers(FINITE)}
+# what a run record written before lens support means: a pinhole camera
+CAMERA_DEFAULTS = {"lens": PINHOLE, "distortion": []}
 SCENE_RULES = {"aabb": vector(6, FINITE), "near": NON_NEGATIVE, "far": POSITIVE,
                "background": COLOUR, "height": integer(1), "width": integer(1),
                "camera": fields(CAMERA_RULES)}
@@ -147,6 +161,7 @@ def check_run_record(run, source) -> None:
     fields(PROGRESS_RULES)(run, where)
     model_config_from(run, train_config_from(run, source), source)
     fields(DATA_RULES)(run.get("data"), f"{where}.data")
+    _fill_camera_defaults(run.get("scene"))
     fields(SCENE_RULES)(run.get("scene"), f"{where}.scene")
     _check_scene_ranges(run["scene"], f"{where}.scene")
 
@@ -219,9 +234,22 @@ def _type_name(hint) -> str:
     return hint.__name__ if isinstance(hint, type) else str(hint).replace("NoneType", "None")
 
 
+def _fill_camera_defaults(scene):
+    """Give a camera record without lens fields (an older clnerf's) their defaults."""
+    if isinstance(scene, dict) and isinstance(scene.get("camera"), dict):
+        for key, value in CAMERA_DEFAULTS.items():
+            scene["camera"].setdefault(key, value)
+
+
 def _check_scene_ranges(scene: dict, where: str):
     low, high = scene["aabb"][:3], scene["aabb"][3:]
     if not all(a < b for a, b in zip(low, high)):
         _fail(f"{where}.aabb", "[min x, y, z, max x, y, z] with min < max", scene["aabb"])
     if not scene["near"] < scene["far"]:
         _fail(f"{where}.far", f"a number > near ({scene['near']})", scene["far"])
+    camera = scene["camera"]
+    names = COEFFICIENTS[camera["lens"]]
+    if len(camera["distortion"]) != len(names):
+        _fail(f"{where}.camera.distortion",
+              f"{len(names)} coefficients for the {camera['lens']} lens ({', '.join(names)})"
+              if names else "[] for a pinhole lens", camera["distortion"])

@@ -18,6 +18,7 @@ from ..models import MODELS
 from ..models.renderer import Renderer, SceneBounds
 from ..stages.adam import Adam, ExponentialDecay
 from ..stages.loss import ColourLoss
+from ..stages.rays import Rays
 from .checkpoint import restore_grid, restore_parameters
 
 
@@ -60,7 +61,7 @@ class Trainer:
 
     Args:
         rt: the runtime.
-        train: a :class:`clnerf.data.Split` (images, poses, intrinsics).
+        train: a :class:`clnerf.data.Split` (images, poses, intrinsics, lens).
         bounds: the scene box and ray range.
         background: the colour the images were composited onto, float [3].
         config: a :class:`TrainConfig`.
@@ -85,6 +86,10 @@ class Trainer:
         self.images = rt.to_device(train.images.astype(dtype))
         self.poses = rt.to_device(train.poses.astype(dtype))
         self.intrinsics = rt.to_device(train.intrinsics.astype(dtype))
+        # distortion: real [N, C], the lens coefficients (None for a pinhole)
+        self.camera_rays = Rays(rt, dtype, lens=train.lens)
+        self.distortion = (None if train.distortion is None
+                           else rt.to_device(train.distortion.astype(dtype)))
         self.background = rt.to_device(np.asarray(background, dtype))
         self.n_images, self.height, self.width = train.images.shape[:3]
         self.step_count = 0
@@ -120,8 +125,9 @@ class Trainer:
             self.batch_rays, self.n_images, self.height * self.width, cfg.seed,
             self.step_count, out=self._picks)
         target = rays.gather_rgb(self.images, image_index, pixel_index, out=self._target)
-        origins, directions = rays.from_pixels(image_index, pixel_index, self.poses,
-                                               self.intrinsics, self.width, out=self._rays)
+        origins, directions = self.camera_rays.from_pixels(
+            image_index, pixel_index, self.poses, self.intrinsics, self.width,
+            distortion=self.distortion, out=self._rays)
         color, _, _ = self.renderer.forward(origins, directions, self.background,
                                             cfg.seed, self.step_count, jitter=True)
         _, dcolor = self.loss_stage.forward(color, target, self._dcolor, self._loss)
