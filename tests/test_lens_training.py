@@ -3,24 +3,28 @@ clnerf through a strong barrel lens, trained with and without its lens
 model, and compared on held-out views.
 
 A model trained as if the lens were a pinhole learns a warped scene that
-still fits the distorted photos nearly as well (measured 22.2 against 22.7
-dB after 300 steps), so the decisive comparison is with the scene itself:
-the same held-out cameras rendered through a pinhole against the pinhole
-ground truth, where ignoring the lens costs 2-3.5 dB (measured 18.0 against
-20.0 dB after 200 steps, 18.8 against 22.3 after 300), while the model
-trained through the lens is as good through a pinhole as through the lens
-(within 0.5 dB).
+still fits the distorted photos nearly as well (measured 21.3 against 21.5
+dB after the 200 steps here), so the decisive comparison is with the scene
+itself: the same held-out cameras rendered through a pinhole against the
+pinhole ground truth, where ignoring the lens costs 2.7 dB (measured 18.35
+against 21.07 dB; 18.8 against 22.3 after 300 steps), while the model
+trained through the lens is about as good through a pinhole as through the
+lens (0.4 dB apart).
 """
 
 import dataclasses
+import json
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from clnerf.data.builtin import load_builtin
+from clnerf.cli import main
+from clnerf.data.builtin import hemisphere_cameras, load_builtin
 from clnerf.data.dataset import Downscale
 from clnerf.metrics import psnr
 from clnerf.models.renderer import render_image
+from clnerf.run.checkpoint import load_checkpoint
 from clnerf.run.evaluation import evaluate_views
 from clnerf.run.loop import scene_bounds
 from clnerf.run.step import TrainConfig, Trainer, view_renderer
@@ -72,3 +76,32 @@ def test_training_through_the_lens_beats_ignoring_it(rt, scenes):
     assert scores["lens, pinhole views"] > scores["pinhole, pinhole views"] + 1.5, scores
     assert abs(scores["lens, pinhole views"] - scores["lens"]) < 1.0, scores
     assert scores["lens"] > scores["pinhole"], scores
+
+
+def test_a_run_keeps_its_lens_and_eval_and_render_use_it(tmp_path, rng, capsys):
+    """clnerf train, eval and render --poses on an instant-ngp capture with
+    lens distortion: the run record keeps the lens; eval reproduces the
+    run's final PSNR through it."""
+    folder = tmp_path / "capture"
+    (folder / "images").mkdir(parents=True)
+    frames = []
+    for index, pose in enumerate(hemisphere_cameras(9, 4.0)):
+        iio.imwrite(folder / "images" / f"{index}.png",
+                    rng.integers(0, 256, (12, 16, 3), dtype=np.uint8))
+        frames.append({"file_path": f"images/{index}.png", "transform_matrix": pose.tolist()})
+    lens = {"k1": -0.2, "k2": 0.05, "p1": 1e-3, "p2": -1e-3}
+    (folder / "transforms.json").write_text(json.dumps({"fl_x": 14.0, **lens, "frames": frames}))
+    run = tmp_path / "run"
+    fast = ["--model", "tiny", "--batch-rays", "64", "--samples", "8", "--quiet"]
+    assert main(["train", str(folder), "--out", str(run), "--steps", "3", *fast]) == 0
+    camera = load_checkpoint(run)["run"]["scene"]["camera"]
+    assert camera["lens"] == "opencv"
+    np.testing.assert_allclose(camera["distortion"], [-0.2, 0.05, 1e-3, -1e-3, 0.0], rtol=1e-6)
+    final = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()][-1]
+    capsys.readouterr()
+    assert main(["eval", str(run), "--quiet"]) == 0
+    evaluated = json.loads(capsys.readouterr().out)
+    assert final["kind"] == "eval" and evaluated["psnr"] == pytest.approx(final["psnr"], abs=1e-4)
+    assert main(["render", str(run), "--poses", str(folder / "transforms.json"), "--out",
+                 str(tmp_path / "frames"), "--quiet"]) == 0
+    assert len(list((tmp_path / "frames").glob("*.png"))) == 9

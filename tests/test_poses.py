@@ -1,10 +1,17 @@
-"""`clnerf poses`: structure from motion on photos rendered by clnerf from
-known cameras (the built-in scene), the transforms.json it writes read back
-by clnerf, and the errors users can cause."""
+"""`clnerf poses`: structure from motion on the fern photos (when ../shared
+is present; checked against the poses of its poses_bounds.npy, which COLMAP
+made from the full-size photos), the transforms.json it writes read back by
+clnerf, and the errors users can cause.
+
+The built-in scene does not serve here: its smooth, shaded solids on a
+plain background give COLMAP too few stable features (4 of 12 views at
+240x240 registered, 8 of 12 at 320x320, measured), while fern's 20 photos
+all register.
+"""
 
 import json
-import math
 import sys
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -12,35 +19,10 @@ import pytest
 
 from clnerf.cli import main
 from clnerf.data import load_dataset
-from clnerf.data.builtin import CAMERA_ANGLE, render, still_life
-from clnerf.data.cameras import focal_from_angle, look_at
-from clnerf.data.images import composite
 from clnerf.data.sfm import estimate_poses
 from clnerf.errors import DataError
 
-SIZE = 240  # pixels, square
-VIEWS = 12
-
-
-def arc_cameras(count: int) -> np.ndarray:
-    """Cameras 8 degrees apart on an arc at distance 3.5, looking at the origin."""
-    azimuth = np.radians(8.0) * np.arange(count)
-    eyes = 3.5 * np.stack([np.cos(azimuth) * math.cos(0.6), np.sin(azimuth) * math.cos(0.6),
-                           np.full(count, math.sin(0.6))], axis=1)
-    return look_at(eyes, np.zeros(3))
-
-
-@pytest.fixture(scope="module")
-def photos(tmp_path_factory):
-    """VIEWS photos of the built-in scene on a grey background, and their cameras."""
-    folder = tmp_path_factory.mktemp("photos")
-    poses = arc_cameras(VIEWS)
-    colour, alpha = render(still_life(np.random.default_rng(1)), poses,
-                           focal_from_angle(CAMERA_ANGLE, SIZE), SIZE, 2)
-    for index, (c, a) in enumerate(zip(colour, alpha)):
-        image = composite(c, a, (0.5, 0.5, 0.5))
-        iio.imwrite(folder / f"photo_{index:02d}.png", (image * 255 + 0.5).astype(np.uint8))
-    return folder, poses
+FERN = Path("/work/shared/data/nerf_llff_data/fern")
 
 
 def similarity_residual(found: np.ndarray, truth: np.ndarray) -> float:
@@ -54,22 +36,26 @@ def similarity_residual(found: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt((residual**2).sum(1).mean() / (b**2).sum(1).mean()))
 
 
-def test_poses_of_rendered_photos(photos, tmp_path):
-    folder, truth = photos
-    out = tmp_path / "scene"
-    summary = estimate_poses(folder, out, progress=False, log=lambda *a: None)
-    assert summary["registered"] == VIEWS
+def test_poses_of_the_fern_photos(tmp_path):
+    if not (FERN / "images_8").is_dir():
+        pytest.skip(f"the fern scene is not present in {FERN}")
+    out = tmp_path / "fern"
+    summary = estimate_poses(FERN / "images_8", out, progress=False, log=lambda *a: None)
+    assert summary["registered"] == summary["photos"] == 20
     document = json.loads((out / "transforms.json").read_text())
-    assert document["camera_model"] == "OPENCV" and document["w"] == SIZE
+    assert document["camera_model"] == "OPENCV" and (document["w"], document["h"]) == (504, 378)
     assert {"k1", "k2", "p1", "p2", "aabb_scale", "scale", "offset"} <= set(document)
-    focal = focal_from_angle(CAMERA_ANGLE, SIZE)
-    assert document["fl_x"] == pytest.approx(focal, rel=0.02)
-    data = load_dataset(out, progress=False)  # the file is clnerf's to read, no flags
-    assert data.train.num_views + data.test.num_views == VIEWS
-    poses = np.concatenate([data.test.poses, data.train.poses])
-    names = data.test.names + data.train.names
-    index = [int(name.split("_")[-1][:2]) for name in names]
-    assert similarity_residual(poses[:, :3, 3], truth[index, :3, 3]) < 0.01
+    assert document["fl_x"] == pytest.approx(407.57, rel=0.05)  # poses_bounds.npy's, at 504 px
+    found = load_dataset(out, progress=False)  # clnerf reads it with no flags
+    truth = load_dataset(FERN, 8, progress=False)
+    assert found.test.names == [f"images/{name}" for name in truth.test.names]
+    poses = np.concatenate([found.train.poses, found.test.poses])
+    want = np.concatenate([truth.train.poses, truth.test.poses])
+    assert similarity_residual(poses[:, :3, 3], want[:, :3, 3]) < 0.03  # 0.011 measured
+    relative = [np.degrees(np.arccos(np.clip((np.trace(
+        (poses[0, :3, :3].T @ poses[k, :3, :3]).T @ (want[0, :3, :3].T @ want[k, :3, :3])) - 1)
+        / 2, -1, 1))) for k in range(1, 20)]
+    assert max(relative) < 0.5  # degrees; 0.18 measured
     assert (out / "colmap/sparse/0/cameras.bin").is_file() and (out / "images").is_symlink()
 
 

@@ -74,7 +74,7 @@ def estimate_poses(photos: Path, out: Path, camera_model: str = "OPENCV",
     (work / "sparse").mkdir(parents=True)
     database = work / "database.db"
     pycolmap.set_random_seed(0)
-    pycolmap.logging.minloglevel = pycolmap.logging.WARNING  # its INFO lines bury the bars
+    pycolmap.logging.minloglevel = pycolmap.logging.ERROR  # its log lines bury the bars
     seconds = {}
 
     start = time.monotonic()
