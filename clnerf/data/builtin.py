@@ -13,6 +13,8 @@ vectorised over the rays of a view; each pixel averages its 2x2 sub-pixels
 (premultiplied, like the area downscale of image files). Cameras sit on a
 Fibonacci spiral over the upper hemisphere at distance 4, looking at the
 origin with NeRF-synthetic's field of view. Every 8th view is held out.
+A lens (model and coefficients, :mod:`clnerf.data.lens`) renders the views
+through that distortion instead of a pinhole, for tests of distorted cameras.
 
 Vectors here are component-major float32 [3, R] (x, y, z rows over R rays or
 points): numpy runs row-wise arithmetic on them several times faster than on
@@ -38,6 +40,8 @@ from .dataset import (
     holdout_indices,
 )
 from .images import block_mean, composite
+from .lens import PINHOLE, combined_lens
+from .lens import camera_directions as lens_directions
 
 NUM_VIEWS = 100
 IMAGE_SIZE = 100  # pixels, square
@@ -200,13 +204,14 @@ class Solid:
 
 
 def load_builtin(seed: int, scale: Downscale, background, splits,
-                 backdrop: bool = False) -> Dataset:
+                 backdrop: bool = False,
+                 lens: tuple[str, tuple] = (PINHOLE, ())) -> Dataset:
     """The built-in scene for ``seed``: 100 views of 100x100 pixels (divided
-    by the downscale), composited onto ``background``; only the views of
-    ``splits`` are rendered. With ``backdrop``, the unbounded variant: the
-    scene stands inside a textured sphere BACKDROP_RADIUS away, which every
-    ray that misses the solids meets (no transparent pixels; the box is its
-    foreground)."""
+    by the downscale), composited onto ``background``, seen through ``lens``
+    (model, coefficients); only the views of ``splits`` are rendered. With
+    ``backdrop``, the unbounded variant: the scene stands inside a textured
+    sphere BACKDROP_RADIUS away, which every ray that misses the solids meets
+    (no transparent pixels; the box is its foreground)."""
     downscale = scale.factor_for(IMAGE_SIZE, IMAGE_SIZE, "the built-in scene")
     solids = still_life(np.random.default_rng(seed))
     indices = holdout_indices(NUM_VIEWS, "the built-in scene")
@@ -214,8 +219,9 @@ def load_builtin(seed: int, scale: Downscale, background, splits,
     poses = hemisphere_cameras(NUM_VIEWS, CAMERA_DISTANCE)
     focal = focal_from_angle(CAMERA_ANGLE, IMAGE_SIZE)
     premultiplied, alpha = render(solids, poses[rendered], focal, IMAGE_SIZE,
-                                  SUPERSAMPLING * downscale, backdrop)
+                                  SUPERSAMPLING * downscale, backdrop, lens)
     intrinsics = np.float32([focal, focal, IMAGE_SIZE / 2, IMAGE_SIZE / 2]) / downscale
+    lens_model, distortion = combined_lens([lens] * rendered.size, "the built-in scene")
     views = Split(
         images=np.stack(
             [composite(colour, cover, background) for colour, cover in zip(premultiplied, alpha)]
@@ -224,6 +230,8 @@ def load_builtin(seed: int, scale: Downscale, background, splits,
         poses=poses[rendered],
         intrinsics=np.tile(intrinsics, (rendered.size, 1)),
         names=[f"view_{index:03d}" for index in rendered],
+        lens=lens_model,
+        distortion=distortion,
     )
     aabb_min, aabb_max = cube(np.zeros(3), HALF_SIZE)
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
@@ -314,12 +322,13 @@ def hemisphere_cameras(num_views: int, distance: float) -> np.ndarray:
 
 
 def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, factor: int,
-           backdrop: bool = False):
+           backdrop: bool = False, lens: tuple[str, tuple] = (PINHOLE, ())):
     """Premultiplied colour float32 [N, s, s, 3] and alpha [N, s, s] of
     ``size`` x ``size`` views, s = size * SUPERSAMPLING / factor: rays through
-    the centres of the sub-pixels, averaged over factor x factor blocks."""
+    the centres of the sub-pixels (and the ``lens``), averaged over factor x
+    factor blocks."""
     fine = size * SUPERSAMPLING
-    camera_rays = camera_directions(focal * SUPERSAMPLING, fine)  # [3, fine * fine]
+    camera_rays = camera_directions(focal * SUPERSAMPLING, fine, lens)  # [3, fine * fine]
     colours, alphas = [], []
     for pose in poses:
         colour, alpha = shade(solids, pose[:3, 3:], pose[:3, :3] @ camera_rays, backdrop)
@@ -328,13 +337,13 @@ def render(solids: list[Solid], poses: np.ndarray, focal: float, size: int, fact
     return np.stack(colours), np.stack(alphas)
 
 
-def camera_directions(focal: float, size: int) -> np.ndarray:
+def camera_directions(focal: float, size: int, lens: tuple[str, tuple] = (PINHOLE, ())):
     """Unit ray directions float32 [3, size * size] in the camera frame
-    through the pixel centres of a size x size image, row by row."""
+    through the pixel centres of a size x size image, row by row, through
+    ``lens`` (model, coefficients)."""
     centres = (np.arange(size) + 0.5 - size / 2) / focal
-    u, v = np.meshgrid(centres, -centres)
-    directions = np.stack([u.ravel(), v.ravel(), -np.ones(size * size)])
-    return (directions / np.linalg.norm(directions, axis=0)).astype(np.float32)
+    x, y = np.meshgrid(centres, centres)  # distorted normalized coordinates, y down
+    return lens_directions(*lens, x.ravel(), y.ravel()).T.astype(np.float32)
 
 
 def shade(solids: list[Solid], origin: np.ndarray, directions: np.ndarray,
