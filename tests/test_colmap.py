@@ -118,6 +118,36 @@ def test_dataset_from_a_model(tmp_path, rng, kind):
     assert data.name == tmp_path.name and data.near < data.far
 
 
+def test_points_give_depth_bounds_a_foreground_box_and_the_world_scale(tmp_path, rng):
+    """With enough points in every view, each view's depth bounds are the
+    0.1 and 99.9 percentiles of the depths of the points it sees, the world
+    is rescaled so that the nearest bound is 1 / 0.75 (poses and points
+    alike) and the box is the foreground: it holds the points near the
+    object, which lie within 2.5 near bounds of every camera."""
+    cameras, images, _, poses = scene(rng)
+    points = rng.uniform(-0.5, 0.5, (400, 3))
+    write_text_model(tmp_path / "sparse/0", cameras, images, points)
+    (tmp_path / "images").mkdir()
+    for _, _, _, name in images.values():
+        iio.imwrite(tmp_path / "images" / name, np.zeros((HEIGHT, WIDTH, 3), np.uint8),
+                    extension=".png")
+    data = load_dataset(tmp_path, progress=False)
+    assert data.unbounded
+    bounds = np.concatenate([data.train.depth_bounds, data.test.depth_bounds])
+    assert bounds[:, 0].min() == pytest.approx(1 / 0.75, rel=1e-5)
+    scale = data.points[0, 0] / points[0, 0]
+    np.testing.assert_allclose(data.points, points * scale, rtol=1e-5)
+    local = (data.points - data.test.poses[0, :3, 3]) @ data.test.poses[0, :3, :3]
+    depth = -local[:, 2]
+    u = cameras[5][3][2] + cameras[5][3][0] * local[:, 0] / depth
+    v = cameras[5][3][3] - cameras[5][3][1] * local[:, 1] / depth
+    seen = (depth > 0) & (u >= 0) & (u <= WIDTH) & (v >= 0) & (v <= HEIGHT)
+    np.testing.assert_allclose(data.test.depth_bounds[0],
+                               np.percentile(depth[seen], (0.1, 99.9)), rtol=1e-5)
+    assert np.all(data.points >= data.aabb_min) and np.all(data.points <= data.aabb_max)
+    assert data.near == pytest.approx(0.9 / 0.75, rel=1e-5)
+
+
 @pytest.mark.parametrize("kind", ["bin", "txt"])
 def test_reader_agrees_with_pycolmap(tmp_path, rng, kind):
     write_dataset(tmp_path, rng, kind, camera_ids=tuple(CAMERAS))

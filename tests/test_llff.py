@@ -60,9 +60,20 @@ def llff(tmp_path, rng):
     return tmp_path, poses, bounds
 
 
+def in_clnerf_units(poses: np.ndarray, bounds: np.ndarray):
+    """The poses and bounds of the file in the world clnerf trains in: scaled
+    so that the nearest bound lies at 1 / 0.75 (NeRF's LLFF loader)."""
+    scale = 1 / (0.75 * bounds[:, 0].min())
+    poses = poses.copy()
+    poses[:, :3, 3] *= scale
+    return poses, bounds * scale
+
+
 def test_poses_intrinsics_bounds_and_split(llff):
     folder, poses, bounds = llff
+    poses, bounds = in_clnerf_units(poses, bounds)
     data = load_dataset(folder, progress=False)
+    assert data.unbounded
     assert data.split_rule == EVERY_8TH_HELD_OUT
     assert data.test.names == ["IMG_0000.png", "IMG_0008.png"]
     assert data.train.names[:2] == ["IMG_0001.png", "IMG_0002.png"]
@@ -78,15 +89,25 @@ def test_poses_intrinsics_bounds_and_split(llff):
     np.testing.assert_array_equal(data.train.images[2], image)
 
 
-def test_the_box_holds_what_every_view_sees_between_its_bounds(llff):
+def test_the_box_is_the_foreground_every_view_sees(llff):
+    """The box holds each view's frustum from its near bound to 2.5 times it
+    (the fixture's far bounds lie beyond that), and not the far bound."""
     folder, poses, bounds = llff
+    poses, bounds = in_clnerf_units(poses, bounds)
     data = load_dataset(folder, splits=("test",), progress=False)
-    # the far corners of view 3's frustum, and its point at the near bound on the axis
-    for u, v, depth in ((0, 0, bounds[3, 1]), (WIDTH, HEIGHT, bounds[3, 1]),
-                        (WIDTH / 2, HEIGHT / 2, bounds[3, 0])):
+
+    def point(u, v, depth):  # of view 3, in the world
         camera = np.array([(u - WIDTH / 2) / FOCAL, -(v - HEIGHT / 2) / FOCAL, -1.0]) * depth
-        point = poses[3, :3, :3] @ camera + poses[3, :3, 3]
-        assert np.all(point >= data.aabb_min - 1e-4) and np.all(point <= data.aabb_max + 1e-4)
+        return poses[3, :3, :3] @ camera + poses[3, :3, 3]
+
+    def inside(p):
+        return np.all(p >= data.aabb_min - 1e-4) and np.all(p <= data.aabb_max + 1e-4)
+
+    foreground_end = 2.5 * bounds[3, 0]
+    for u, v, depth in ((0, 0, foreground_end), (WIDTH, HEIGHT, foreground_end),
+                        (WIDTH / 2, HEIGHT / 2, bounds[3, 0])):
+        assert inside(point(u, v, depth))
+    assert not inside(point(WIDTH / 2, HEIGHT / 2, bounds[3, 1]))
     assert data.aabb_max[2] < 0  # all of it in front of the cameras (down -z)
 
 
@@ -170,5 +191,6 @@ def test_fern():
     rows = np.load(FERN / "poses_bounds.npy")
     matrices = rows[:, :15].reshape(-1, 3, 5)
     nerf = np.concatenate([matrices[:, :, 1:2], -matrices[:, :, 0:1], matrices[:, :, 2:4]], 2)
+    nerf[:, :, 3] /= 0.75 * rows[:, 15].min()  # the world rescaled: nearest bound at 1 / 0.75
     np.testing.assert_allclose(data.test.poses[:, :3, :], nerf[[0, 8, 16]], atol=1e-6)
-    assert data.near < rows[:, 15].min() and data.far > rows[:, 16].max()
+    assert data.near < 1 / 0.75 and data.far > rows[:, 16].max() / (0.75 * rows[:, 15].min())

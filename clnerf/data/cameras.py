@@ -16,6 +16,21 @@ NERF_SYNTHETIC_HALF_SIZE = 1.5  # the scene box of NeRF-synthetic is [-1.5, 1.5]
 NERF_SYNTHETIC_NEAR = 2.0  # and its rays are sampled over [2, 6]
 NERF_SYNTHETIC_FAR = 6.0
 NEAR_FLOOR = 0.01  # near is at least this fraction of the box diagonal
+# A real capture's foreground box ends at this multiple of each view's near
+# depth bound (or at its far bound, if nearer): for fern (bounds 17-19 to
+# 65-80) the leaves lie in it and the wall behind them in the contracted space
+# beyond.
+FOREGROUND_DEPTH = 2.5
+NEAR_MARGIN = 0.9  # rays start at this fraction of the nearest depth bound
+# Depth bounds from structure-from-motion points: these percentiles of the
+# depths of the points a view sees (as LLFF's imgs2poses takes 0.1 and 99.9).
+POINT_DEPTH_PERCENTILES = (0.1, 99.9)
+MIN_POINTS_PER_VIEW = 20
+# A real capture's world is rescaled so that its nearest depth bound lies at
+# 1 / NEAR_UNIT (NeRF's LLFF loader, bd_factor 0.75): densities are per world
+# unit, and a field starts out equally dense in every scene's own units only if
+# the scenes are of one size (fern's raw bounds are 17-80 units, lego's box 3).
+NEAR_UNIT = 0.75
 
 
 def focal_from_angle(angle: float, size: float) -> float:
@@ -145,3 +160,53 @@ def far_for_depth(depth: float, intrinsics: np.ndarray, width: int, height: int)
     across = np.maximum(np.abs(cx), np.abs(width - cx)) / fx
     down = np.maximum(np.abs(cy), np.abs(height - cy)) / fy
     return float(depth * np.sqrt(1 + across**2 + down**2).max())
+
+
+def foreground_box(poses: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
+                   depth_bounds: np.ndarray):
+    """The foreground box (aabb_min, aabb_max, float32 [3]) and the rays'
+    (near, far) of a real capture whose views see content between known
+    depths (``depth_bounds`` float [N, 2]): the box holds every view's frustum
+    from its near bound to FOREGROUND_DEPTH times it; rays start at
+    NEAR_MARGIN of the nearest bound (the bounds are percentiles, so a few
+    points lie nearer) and reach the farthest bound at any image corner."""
+    bounds = np.asarray(depth_bounds, np.float64)
+    foreground = np.stack([bounds[:, 0], np.minimum(bounds[:, 1], FOREGROUND_DEPTH * bounds[:, 0])],
+                          axis=1)
+    aabb_min, aabb_max = box_from_depth_bounds(poses, intrinsics, width, height, foreground)
+    near = NEAR_MARGIN * float(bounds[:, 0].min())
+    return aabb_min, aabb_max, near, far_for_depth(float(bounds[:, 1].max()), intrinsics, width,
+                                                  height)
+
+
+def depth_bounds_from_points(poses: np.ndarray, intrinsics: np.ndarray, width: int, height: int,
+                             points: np.ndarray) -> np.ndarray | None:
+    """Per view (near, far) float32 [N, 2]: the POINT_DEPTH_PERCENTILES of the
+    depths (along the camera's -z axis) of the ``points`` float [P, 3] in
+    front of it that project into its image (through a pinhole: a bound
+    needs no lens); None when a view sees fewer
+    than MIN_POINTS_PER_VIEW of them."""
+    fx, fy, cx, cy = np.asarray(intrinsics, np.float64).T
+    bounds = []
+    for k, pose in enumerate(np.asarray(poses, np.float64)):
+        local = (np.asarray(points, np.float64) - pose[:3, 3]) @ pose[:3, :3]  # camera frame
+        depth = -local[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = cx[k] + fx[k] * local[:, 0] / depth
+            v = cy[k] - fy[k] * local[:, 1] / depth
+        seen = (depth > 0) & (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+        if seen.sum() < MIN_POINTS_PER_VIEW:
+            return None
+        bounds.append(np.percentile(depth[seen], POINT_DEPTH_PERCENTILES))
+    return np.asarray(bounds, np.float32)
+
+
+def rescaled_to_near(poses: np.ndarray, depth_bounds: np.ndarray, points=None):
+    """(poses, depth_bounds, points, scale): a real capture in the world
+    scaled by ``scale = 1 / (NEAR_UNIT * nearest bound)`` about the origin
+    (camera positions, bounds and points float32 multiplied by it)."""
+    scale = 1.0 / (NEAR_UNIT * float(np.min(depth_bounds[:, 0])))
+    poses = poses.copy()
+    poses[:, :3, 3] *= scale
+    points = None if points is None else (points * scale).astype(np.float32)
+    return poses, (depth_bounds * scale).astype(np.float32), points, scale

@@ -21,8 +21,12 @@ COLMAP's (``colmap/scene/reconstruction_io.cc``):
 COLMAP's camera frame is OpenCV's (x right, y down, z forward); clnerf's
 camera-to-world pose is the inverse of [R | t] with its y and z axes
 negated, in COLMAP's world frame. The registered images are sorted by name
-and every 8th is held out (the protocol of mip-NeRF 360). The scene box and
-ray range come from the cameras (:func:`clnerf.data.cameras.box_from_cameras`).
+and every 8th is held out (the protocol of mip-NeRF 360). A COLMAP model is
+a real capture, so the scene is unbounded: where its points give each view
+depth bounds (:func:`clnerf.data.cameras.depth_bounds_from_points`), the box
+is the foreground they imply and the world is rescaled, as for LLFF data
+(:func:`clnerf.data.cameras.foreground_box`); without points it comes from
+the cameras (:func:`clnerf.data.cameras.box_from_cameras`).
 """
 
 from __future__ import annotations
@@ -34,7 +38,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
-from .cameras import box_from_cameras, near_far_for_box
+from .cameras import (
+    box_from_cameras,
+    depth_bounds_from_points,
+    foreground_box,
+    near_far_for_box,
+    rescaled_to_near,
+)
 from .dataset import EVERY_8TH_HELD_OUT, Dataset, Downscale
 from .lens import FISHEYE, OPENCV, PINHOLE, combined_lens
 from .photos import image_folders, load_photo_splits, pick_image_folder
@@ -379,13 +389,21 @@ def load_colmap(folder: Path, model: Path, scale: Downscale, background, progres
     lens, distortion = combined_lens([cameras[image.camera_id].lens() for image in ordered], where)
     poses = np.stack([image.cam_to_world() for image in ordered]).astype(np.float32)
     intrinsics = np.array([cameras[image.camera_id].intrinsics() for image in ordered])
+    height, width = full_size
+    depth_bounds = (None if points is None
+                    else depth_bounds_from_points(poses, intrinsics, width, height, points))
+    if depth_bounds is not None:
+        poses, depth_bounds, points, _ = rescaled_to_near(poses, depth_bounds, points)
     views = {"poses": poses, "intrinsics": intrinsics, "names": [i.name for i in ordered],
-             "lens": lens, "distortion": distortion, "depth_bounds": None}
+             "lens": lens, "distortion": distortion, "depth_bounds": depth_bounds}
     loaded = load_photo_splits(paths, image_folder, views, splits, background, folder.name,
                                progress, where)
-    height, width = full_size
-    aabb_min, aabb_max = box_from_cameras(poses, intrinsics, width, height, where)
-    near, far = near_far_for_box(poses, aabb_min, aabb_max)
+    if depth_bounds is None:
+        aabb_min, aabb_max = box_from_cameras(poses, intrinsics, width, height, where)
+        near, far = near_far_for_box(poses, aabb_min, aabb_max)
+    else:
+        aabb_min, aabb_max, near, far = foreground_box(poses, intrinsics, width, height,
+                                                       depth_bounds)
     return Dataset(
         name=folder.name,
         source=str(folder),
@@ -396,6 +414,7 @@ def load_colmap(folder: Path, model: Path, scale: Downscale, background, progres
         near=near,
         far=far,
         background=np.asarray(background, np.float32),
+        unbounded=True,
         points=points,
     )
 

@@ -13,11 +13,18 @@ frame: (right, up, back) = (y, -x, z) of LLFF.
 The photos are read from ``images/`` or ``images_K/`` as
 :mod:`clnerf.data.photos` picks them for the downscale. Every 8th view
 (0, 8, 16, ...) is held out, the standard protocol. The depth bounds are
-kept per view (``Split.depth_bounds``); the scene box is the region every
-view sees between its bounds (:func:`clnerf.data.cameras.box_from_depth_bounds`),
-rays start at 0.9 of the nearest bound (the bounds are percentiles of the
-depths of COLMAP's points, so a few points lie nearer) and end where the
-farthest bound is reached at an image corner.
+kept per view (``Split.depth_bounds``). A forward-facing capture is
+unbounded: its far content (a wall, the sky) lies many times farther than
+its near content, which a box over everything would resolve with the
+resolution the far content needs, the near objects far too coarsely and with
+thousands of march steps per ray. So the scene box is the foreground, the
+region every view sees from its near bound to a few times it
+(:func:`clnerf.data.cameras.foreground_box`), and what lies beyond
+is contracted (as in mip-NeRF 360 and nerfacto, whose default for LLFF data
+this is; the NeRF paper's NDC does the same job with a projective map). The
+world is rescaled so that the nearest bound lies at 1 / 0.75, as the NeRF
+paper's loader does (:func:`clnerf.data.cameras.rescaled_to_near`): poses
+and bounds are in those units.
 """
 
 from __future__ import annotations
@@ -27,14 +34,13 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
-from .cameras import box_from_depth_bounds, far_for_depth
+from .cameras import foreground_box, rescaled_to_near
 from .dataset import EVERY_8TH_HELD_OUT, Dataset, Downscale
 from .lens import PINHOLE
 from .photos import folder_images, load_photo_splits, pick_image_folder
 
 POSES_BOUNDS = "poses_bounds.npy"
 COLUMNS = 17  # 3x5 pose-and-intrinsics matrix + near, far
-NEAR_MARGIN = 0.9  # rays start at this fraction of the nearest depth bound
 
 
 def is_llff_folder(folder: Path) -> bool:
@@ -45,6 +51,7 @@ def load_llff(folder: Path, scale: Downscale, background, progress: bool, splits
     """The LLFF capture in ``folder``, its ``splits`` decoded."""
     path = folder / POSES_BOUNDS
     poses, (height, width), focal, bounds = read_poses_bounds(path)
+    poses, bounds, _, _ = rescaled_to_near(poses, bounds)
     image_folder = pick_image_folder(folder, (height, width), scale,
                                      lambda candidate: _images(candidate, len(poses), path)[0],
                                      str(path))
@@ -55,7 +62,7 @@ def load_llff(folder: Path, scale: Downscale, background, progress: bool, splits
              "lens": PINHOLE, "distortion": None, "depth_bounds": bounds}
     loaded = load_photo_splits(paths, image_folder, views, splits, background, folder.name,
                                progress, str(path))
-    aabb_min, aabb_max = box_from_depth_bounds(poses, intrinsics, width, height, bounds)
+    aabb_min, aabb_max, near, far = foreground_box(poses, intrinsics, width, height, bounds)
     return Dataset(
         name=folder.name,
         source=str(folder),
@@ -63,9 +70,10 @@ def load_llff(folder: Path, scale: Downscale, background, progress: bool, splits
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,
         aabb_max=aabb_max,
-        near=NEAR_MARGIN * float(bounds[:, 0].min()),
-        far=far_for_depth(float(bounds[:, 1].max()), intrinsics, width, height),
+        near=near,
+        far=far,
         background=np.asarray(background, np.float32),
+        unbounded=True,
     )
 
 
