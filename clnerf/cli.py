@@ -39,14 +39,17 @@ def cmd_devices(args) -> int:
     """Print the OpenCL platforms and devices with their key properties."""
     import pyopencl as cl
 
-    from .runtime import Runtime, list_devices
+    from .runtime import Runtime, default_device, list_devices
 
-    list_devices()  # raises DeviceError, with an install hint, when there is none
+    default = default_device(list_devices())  # DeviceError, with an install hint, if none
     for p_index, platform in enumerate(cl.get_platforms()):
         print(f"platform {p_index}: {platform.name.strip()} ({platform.version.strip()})")
         for d_index, device in enumerate(platform.get_devices()):
             info = Runtime(device).describe()
-            print(f"  device {p_index}:{d_index}: {info['name']}")
+            notes = [f"--device {info['implementation']}"] if info["implementation"] else []
+            notes += ["the default"] if device == default else []
+            print(f"  device {p_index}:{d_index}: {info['name']}"
+                  + (f" ({', '.join(notes)})" if notes else ""))
             for key in ("type", "driver_version", "compute_units",
                         "preferred_vector_width_float", "fp64", "global_mem_bytes"):
                 print(f"    {key}: {info[key]}")

@@ -427,6 +427,7 @@ class Runtime:
         return {
             "name": d.name.strip(),
             "platform": d.platform.name.strip(),
+            "implementation": implementation_of(d),
             "vendor": d.vendor.strip(),
             "driver_version": d.driver_version,
             "opencl_version": d.version,

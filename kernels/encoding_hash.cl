@@ -71,8 +71,12 @@ INLINE uint16 grid_cell(real16 x, int resolution, real16* fraction)
     return cell;
 }
 
-/* Corners of the cells of block `block`'s samples on level `level`. */
-INLINE cell_corners level_corners(__global const real16* x, int block, int level)
+/* Corners of the cells of block `block`'s samples on level `level`, written
+ * to *corners (an out pointer, not a returned struct: a struct return is a
+ * noalias pointer whose inlining leaves llvm.experimental.noalias.scope.decl
+ * calls in the code, which Oclgrind 21.10 cannot run). */
+INLINE void level_corners(__global const real16* x, int block, int level,
+                          cell_corners* corners)
 {
     const int resolution = level_resolution[level];
     const bool hashed = level_hashed[level];
@@ -91,15 +95,13 @@ INLINE cell_corners level_corners(__global const real16* x, int block, int level
         weight[axis][0] = (real)1 - fraction;
         weight[axis][1] = fraction;
     }
-    cell_corners corners;
 #pragma unroll
     for (int b = 0; b < 8; ++b) {
         const uint16 tx = term[0][b & 1], ty = term[1][(b >> 1) & 1], tz = term[2][b >> 2];
         const uint16 index = hashed ? (tx ^ ty ^ tz) & TABLE_MASK : tx + ty + tz;
-        corners.element[b] = (index + (uint)level_offset[level]) * N_FEATURES;
-        corners.weight[b] = weight[0][b & 1] * weight[1][(b >> 1) & 1] * weight[2][b >> 2];
+        corners->element[b] = (index + (uint)level_offset[level]) * N_FEATURES;
+        corners->weight[b] = weight[0][b & 1] * weight[1][(b >> 1) & 1] * weight[2][b >> 2];
     }
-    return corners;
 }
 
 /* table[e[lane]] for the 16 lanes. On an AVX-512 CPU (PoCL compiles for the
@@ -136,7 +138,8 @@ __kernel void hash_encode_forward(const int n_samples,
     const int block = get_global_id(0), level = get_global_id(1);
     if (block * BLOCK >= n_samples)
         return;
-    const cell_corners corners = level_corners(x, block, level);
+    cell_corners corners;
+    level_corners(x, block, level, &corners);
     const lane_mask valid = sample_lanes(block, n_samples);
 #pragma unroll
     for (int f = 0; f < N_FEATURES; ++f) {
@@ -233,7 +236,8 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
                              __global real* grad_table, int n_samples,
                              int block, int level)
 {
-    const cell_corners corners = level_corners(x, block, level);
+    cell_corners corners;
+    level_corners(x, block, level, &corners);
     const int n_lanes = min(BLOCK, n_samples - block * BLOCK);
     real16 dy_level[N_FEATURES];
 #pragma unroll

@@ -45,3 +45,18 @@ def test_a_failed_install_is_never_recorded_as_good(tmp_path):
     assert done.returncode == 1, done.stderr[-2000:]
     assert "failed at 'pip install -e" in done.stderr
     assert not list(venv.glob(".clnerf-installed*"))
+
+
+def test_set_up_refuses_an_unknown_extra_before_touching_anything(tmp_path):
+    venv = tmp_path / "venv"
+    done = subprocess.run(["bash", "-c", 'source "$1/tools/venv.sh" "test,gpu"', "venv.sh",
+                           str(ROOT)], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "CLNERF_VENV": str(venv)})
+    assert done.returncode == 2 and "unknown extra 'gpu'" in done.stderr, done.stderr
+    assert not venv.exists()
+
+
+def test_test_script_needs_a_spec_after_device():
+    done = subprocess.run(["bash", str(ROOT / "tools" / "test.sh"), "--device"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "needs a device spec" in done.stderr

@@ -1,5 +1,10 @@
 """The OpenCL runtime: device choice, caches and its error messages."""
 
+import os
+import re
+import subprocess
+import sys
+
 import numpy as np
 import pyopencl as cl
 import pytest
@@ -17,6 +22,55 @@ def test_default_device_is_a_cpu_when_there_is_one(monkeypatch):
     chosen = select_device()
     if any(d.type & cl.device_type.CPU for d in devices):
         assert chosen.type & cl.device_type.CPU
+
+
+def test_pocl_is_the_default_beside_other_implementations(monkeypatch):
+    """Intel's runtime lists a CPU too, and Oclgrind every device type:
+    without a spec, PoCL's device is taken wherever PoCL is installed."""
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    devices = runtime.list_devices()
+    chosen = select_device()
+    if any(runtime.implementation_of(d) == "pocl" for d in devices):
+        assert runtime.implementation_of(chosen) == "pocl"
+    assert not runtime.is_simulator(chosen) or all(runtime.is_simulator(d) for d in devices)
+
+
+@pytest.mark.parametrize("name", sorted(runtime.IMPLEMENTATIONS))
+def test_implementation_names_pick_their_platform_or_say_what_to_install(monkeypatch, name):
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+    platform, install, _ = runtime.IMPLEMENTATIONS[name]
+    present = [d for d in runtime.list_devices() if d.platform.name.strip() == platform]
+    if present:
+        assert select_device(name) == present[0]
+        assert select_device(name.upper()) == present[0]
+    else:
+        with pytest.raises(DeviceError, match=re.escape(install)):
+            select_device(name)
+
+
+def test_packaged_drivers_are_added_to_the_loaders_list_once(monkeypatch, tmp_path):
+    library = str(tmp_path / "libvendor.so")
+    monkeypatch.setattr(runtime, "packaged_icd_libraries", lambda: [library])
+    monkeypatch.setenv("OCL_ICD_FILENAMES", "/opt/other/libicd.so")
+    runtime.register_packaged_drivers()
+    runtime.register_packaged_drivers()
+    assert os.environ["OCL_ICD_FILENAMES"] == f"/opt/other/libicd.so:{library}"
+
+
+def test_intel_runtime_needs_no_environment_from_the_user():
+    """PYOPENCL_CTX=intel in a fresh process with no loader variables set
+    runs a stage on Intel's runtime (where it is installed)."""
+    if not runtime.packaged_icd_libraries():
+        pytest.skip("Intel's OpenCL runtime is not installed (pip install 'clnerf[intel]')")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OCL_ICD_FILENAMES", "OCL_ICD_VENDORS", "LD_LIBRARY_PATH")}
+    code = ("import numpy as np; from clnerf.stages.loss import ColourLoss; "
+            "loss = ColourLoss(); x = loss.rt.to_device(np.ones((2, 3), np.float32)); "
+            "print(loss.rt.device.platform.name, loss.forward(x, x)[0].get()[0])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, env={**env, "PYOPENCL_CTX": "intel"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "Intel(R) OpenCL 0.0"
 
 
 def test_device_spec_by_index_and_by_name(monkeypatch):

@@ -1,6 +1,6 @@
 # Sourced by tools/train.sh and tools/test.sh as `source venv.sh EXTRAS`
-# (EXTRAS may be ""): create .venv beside the repository (once) and install
-# clnerf into it with those extras. torch (test extra only) is pinned to the
+# (EXTRAS: "" or a comma-separated list of test, intel, oclgrind): create .venv
+# beside the repository (once) and install clnerf into it with those extras. torch (test extra only) is pinned to the
 # CPU build that pip finds locally. An install is stamped as good only when
 # every pip step succeeded and clnerf imports; a failed one prints pip's
 # output and stops.
@@ -8,10 +8,14 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${CLNERF_VENV:-$root/.venv}"
 extras="$1"
-case "$extras" in
-    "" | test) ;;
-    *) echo "tools/venv.sh: unknown extras '$extras' (expected \"\" or test)" >&2; exit 2 ;;
-esac
+IFS=, read -ra requested <<<"$extras"
+for extra in "${requested[@]}"; do
+    case "$extra" in
+        test | intel | oclgrind) ;;
+        *) echo "tools/venv.sh: unknown extra '$extra' in '$extras' (expected \"\" or a" \
+                "comma-separated list of test, intel, oclgrind)" >&2; exit 2 ;;
+    esac
+done
 if [ ! -x "$venv/bin/python" ]; then
     python3 -m venv "$venv"
 fi

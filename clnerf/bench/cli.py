@@ -27,10 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser):
     where.add_argument("--device", help="OpenCL device: P:D indices or a name substring "
                                         "(default: PYOPENCL_CTX, else the first CPU device)")
     where.add_argument("--all-devices", action="store_true",
-                       help="benchmark every OpenCL device, one report each")
+                       help="benchmark every OpenCL device (simulators such as Oclgrind "
+                            "excepted) and compare them side by side")
     parser.add_argument("--json", type=Path, metavar="PATH",
-                        help="write the report as JSON (with several devices: PATH "
-                             "with .P-D before the suffix, one per device)")
+                        help="write the report as JSON (with several devices: the side-by-"
+                             "side comparison, and each device's report at PATH with "
+                             ".LABEL before the suffix, e.g. bench.intel.json)")
     parser.add_argument("--markdown", type=Path, metavar="PATH",
                         help="write the tables as Markdown (default: print them)")
     parser.add_argument("--plots", type=Path, metavar="DIR",
@@ -78,11 +80,13 @@ def sections_from(text: str) -> tuple[str, ...]:
     return sections
 
 
-def devices_from(args) -> list:
-    """(label, device) pairs: the chosen device, or every device labelled "P-D"."""
+def devices_from(args, log=lambda message: None) -> list:
+    """(label, device) pairs: the chosen device (label ""), or every device
+    but the simulators, labelled by implementation ("pocl", "intel") or else
+    by platform and device index ("P-D")."""
     import pyopencl as cl
 
-    from ..runtime import list_devices, select_device
+    from ..runtime import implementation_of, is_simulator, list_devices, select_device
 
     if not args.all_devices:
         return [("", select_device(args.device))]
@@ -90,23 +94,30 @@ def devices_from(args) -> list:
     pairs = []
     for p, platform in enumerate(cl.get_platforms()):
         try:
-            pairs += [(f"{p}-{d}", device) for d, device in enumerate(platform.get_devices())]
+            devices = platform.get_devices()
         except cl.Error:  # a platform without devices
             continue
+        for d, device in enumerate(devices):
+            if is_simulator(device):
+                log(f"skipping {device.name.strip()}: a simulator (run it with --device)")
+                continue
+            name = implementation_of(device)
+            pairs.append((f"{name}-{d}" if name and d else name or f"{p}-{d}", device))
     return pairs
 
 
 def run(args) -> int:
     """Benchmark each device and write the outputs; returns the exit code."""
+    from .compare import comparison, comparison_markdown, write_comparison_plot
     from .report import markdown, summary, write_json, write_plots
     from .run import run_device
 
     config, sections = config_from(args), sections_from(args.sections)
     log = (lambda message: None) if args.quiet else (
         lambda message: print(f"clnerf bench: {message}", file=sys.stderr, flush=True))
-    devices = devices_from(args)
+    devices = devices_from(args, log)
     plots = args.plots or (args.json.parent if args.json else None)
-    tables, summaries = [], []
+    reports, tables, summaries = [], [], []
     for label, device in devices:
         report = run_device(device, config, sections, log)
         suffix = f".{label}" if len(devices) > 1 else ""
@@ -114,8 +125,16 @@ def run(args) -> int:
             write_json(report, args.json.with_name(args.json.stem + suffix + args.json.suffix))
         if plots:
             write_plots(report, plots, suffix)
+        reports.append((label, report))
         tables.append(markdown(report))
         summaries.append(summary(report))
+    if len(reports) > 1:
+        compared = comparison(reports)
+        if args.json:
+            write_json(compared, args.json)
+        if plots:
+            write_comparison_plot(compared, plots)
+        tables.insert(0, comparison_markdown(compared))
     if args.markdown:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text("\n\n".join(tables) + "\n")
