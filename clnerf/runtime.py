@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import functools
 import importlib.metadata
+import math
 import os
 import re
 import warnings
@@ -297,6 +298,7 @@ class Runtime:
         self._programs: dict[tuple, cl.Program] = {}
         self._kernels: dict[tuple, cl.Kernel] = {}
         self._typed: set = set()  # kernels whose scalar argument types are declared
+        self._group_limits: dict = {}  # kernel: the most work-items of one of its groups
         self.builds = 0  # number of programs actually compiled (for tests)
         self.build_logs: dict[tuple, str] = {}  # (filename, options): the driver's build log
 
@@ -380,6 +382,11 @@ class Runtime:
         if local_size is not None:
             ls = (local_size,) if np.isscalar(local_size) else tuple(local_size)
             gs = tuple(max(l, -(-g // l) * l) for g, l in zip(gs, ls))
+            if math.prod(ls) > self._group_limit(kernel):
+                raise DeviceError(
+                    f"kernel {kernel.function_name} runs work-groups of {math.prod(ls)} "
+                    f"work-items; {self.device.name.strip()} allows it at most "
+                    f"{self._group_limit(kernel)}")
         else:
             ls = None
             gs = tuple(max(1, g) for g in gs)
@@ -392,6 +399,14 @@ class Runtime:
             self._typed.add(kernel)
         kernel.set_args(*args)
         return cl.enqueue_nd_range_kernel(self.queue, kernel, gs, ls, wait_for=wait_for)
+
+    def _group_limit(self, kernel: cl.Kernel) -> int:
+        """CL_KERNEL_WORK_GROUP_SIZE of a built kernel on this device (queried once)."""
+        limit = self._group_limits.get(kernel)
+        if limit is None:
+            limit = self._group_limits[kernel] = kernel.get_work_group_info(
+                cl.kernel_work_group_info.WORK_GROUP_SIZE, self.device)
+        return limit
 
     # -- buffers ------------------------------------------------------------
     def empty(self, shape, dtype) -> cla.Array:

@@ -85,12 +85,17 @@ INLINE int clamp_index(int i, int last)
     return i < last ? i : last;
 }
 
+/* The lanes summed as a tree (lane i + lane i + 8, then + 4, + 2, + 1).
+ * Written with component lists rather than .lo/.hi: those are shuffles with
+ * an undefined second operand, which Oclgrind 21.10's uninitialised-value
+ * check takes as making the whole sum undefined (compiled code is the same). */
 INLINE real horizontal_sum(real16 v)
 {
-    const real8 a = v.lo + v.hi;
-    const real4 b = a.lo + a.hi;
-    const real2 c = b.lo + b.hi;
-    return c.x + c.y;
+    const real8 a = (real8)(v.s0, v.s1, v.s2, v.s3, v.s4, v.s5, v.s6, v.s7) +
+                    (real8)(v.s8, v.s9, v.sa, v.sb, v.sc, v.sd, v.se, v.sf);
+    const real4 b = (real4)(a.s0, a.s1, a.s2, a.s3) + (real4)(a.s4, a.s5, a.s6, a.s7);
+    const real2 c = (real2)(b.s0, b.s1) + (real2)(b.s2, b.s3);
+    return c.s0 + c.s1;
 }
 
 INLINE int n_blocks(int n)

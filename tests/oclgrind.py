@@ -35,7 +35,10 @@ import numpy as np
 from clnerf.bench.profiling import ProfiledRuntime
 
 CHECKS = {"OCLGRIND_CHECK_API": "1", "OCLGRIND_DATA_RACES": "1", "OCLGRIND_UNINITIALIZED": "1",
-          "OCLGRIND_MAX_ERRORS": "100"}
+          "OCLGRIND_MAX_ERRORS": "1000"}
+# What Oclgrind writes once it has written OCLGRIND_MAX_ERRORS reports: it is
+# silent from then on, so every later check fails too (it would see nothing).
+SUPPRESSED = "suppressing further errors"
 BUILD_OPTIONS = ("-cl-opt-disable",)
 
 
@@ -76,7 +79,11 @@ class GrindRuntime(ProfiledRuntime):
         self.finish()
         text = self.log.read_text()
         new, self._read = text[self._read:], len(text)
-        return [block.strip() for block in re.split(r"\n\s*\n", new) if block.strip()]
+        reports = [block.strip() for block in re.split(r"\n\s*\n", new) if block.strip()]
+        if SUPPRESSED in text and SUPPRESSED not in new:
+            reports.append(f"Oclgrind stopped reporting earlier ({SUPPRESSED}): nothing "
+                           "run since has been checked")
+        return reports
 
 
 def kernel_names(folder: Path) -> set[str]:

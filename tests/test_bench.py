@@ -54,6 +54,10 @@ STAGES = {("rays", "forward"), ("sampling", "forward"), ("encoding_frequency", "
 # (2048 cells) only to ~2048 ulp(1) = 2.4e-4. With exact inputs (error) the
 # frequency encoding adds its phase error 2^(L-1) ulp(x) (L = 10: ~3e-5).
 ARITHMETIC_ERROR = {"encoding_hash": 1e-3}
+# -cl-fast-relaxed-math lets a driver compute exp and divisions at reduced
+# accuracy. Intel's CPU runtime does in the field head (trunc_exp density,
+# sigmoid colour): 8.8e-5 measured there, PoCL POCL_FIELD_HEAD_FAST.
+FAST_MATH_ARITHMETIC_ERROR = {"field_head": 2e-4}
 ERROR = 1e-3
 DEFAULT_ARITHMETIC_ERROR = 1e-5
 # -- exact references ---------------------------------------------------------------
@@ -309,8 +313,8 @@ def test_every_stage_is_timed_and_checked(quick):
         assert finite_positive(k["torch_median_s"]) and finite_positive(k["torch_ratio"]), name
         assert math.isclose(k["torch_ratio"], k["torch_median_s"] / k["median_s"]), name
         assert 0 <= k["error"] < ERROR, name
-        assert k["arithmetic_error"] < ARITHMETIC_ERROR.get(k["stage"],
-                                                           DEFAULT_ARITHMETIC_ERROR), name
+        bounds = {**ARITHMETIC_ERROR, **(FAST_MATH_ARITHMETIC_ERROR if k["build_options"] else {})}
+        assert k["arithmetic_error"] < bounds.get(k["stage"], DEFAULT_ARITHMETIC_ERROR), name
     assert {k["build_options"] for k in kernels} == {"", "-cl-fast-relaxed-math"}
 
 

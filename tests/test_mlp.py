@@ -518,3 +518,21 @@ def test_broken_fused_kernel_is_caught(rt, rng, mutation):
               source=mutated_source("mlp.cl", *FUSED_MUTATIONS[mutation]))
     with pytest.raises(AssertionError):
         check_mlp_against_torch(rt, mlp, x, extra, dy, 1e-3)
+
+
+def test_fused_mlp_falls_back_to_layers_where_its_staging_does_not_fit(rt, monkeypatch):
+    """ngp's colour network stages 294 real16s per sample block in its fused
+    backward: 36.75 KiB in float64, over a 32 KiB local memory (Oclgrind's;
+    many GPUs have 32-48 KiB). Such a device runs it layer by layer."""
+    import types
+
+    from clnerf.stages.mlp import FusedMLPKernels
+
+    colour = MLPConfig(16, 64, 2, 3, n_extra=16)
+    assert FusedMLPKernels.staged_rows(colour) == 294
+    small = types.SimpleNamespace(device=types.SimpleNamespace(local_mem_size=32768))
+    assert FusedMLPKernels.fits(small, np.float32, colour)
+    assert not FusedMLPKernels.fits(small, np.float64, colour)
+    assert MLP(rt, np.float32, colour).fused is not None
+    monkeypatch.setattr(FusedMLPKernels, "fits", classmethod(lambda cls, rt, dtype, config: False))
+    assert MLP(rt, np.float32, colour).fused is None

@@ -188,8 +188,15 @@ def test_random_shapes_and_magnitudes(rt, n_samples, n_dims, config, exponent, d
 
 def test_native_sin_would_fail_the_large_positions(rt, rng):
     """The test above can fail: with native_sin/native_cos (DESIGN.md: garbage
-    near |x| ~ 1e6 on PoCL) the kernel error at |x| <= 1e6 is far beyond 4 ulp."""
+    near |x| ~ 1e6 on PoCL) the kernel error at |x| <= 1e6 is far beyond 4 ulp.
+    A fact of PoCL's: Intel's runtime's native_sin stays within the bound there
+    (1.1e-7 measured)."""
     from mutation import mutated_source
+
+    from clnerf.runtime import implementation_of
+
+    if implementation_of(rt.device) != "pocl":
+        pytest.skip(f"native_sin is PoCL's problem, not {rt.device.platform.name.strip()}'s")
 
     native = mutated_source(
         "encoding_frequency.cl",

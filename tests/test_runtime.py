@@ -135,3 +135,16 @@ def test_float64_on_a_device_without_fp64_says_so(monkeypatch):
 def test_missing_kernel_name_is_a_build_error(rt):
     with pytest.raises(BuildError, match="no kernel"):
         rt.kernel("composite.cl", "no_such_kernel")
+
+
+def test_a_work_group_larger_than_the_device_allows_is_a_clear_error(rt):
+    """Fixed local sizes are checked against the kernel's limit on the device
+    (CL_KERNEL_WORK_GROUP_SIZE), not assumed to fit."""
+    fresh = Runtime(rt.device)
+    kernel = fresh.kernel("x.cl", "scale", "float", source=runtime.read_kernel_source("x.cl", SOURCE))
+    x = fresh.to_device(np.ones(16, np.float32))
+    limit = kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, fresh.device)
+    fresh.launch(kernel, 16, min(16, limit), x, np.float32(2))
+    fresh._group_limits[kernel] = 8  # as on a device that allows this kernel 8
+    with pytest.raises(DeviceError, match="scale runs work-groups of 16 work-items.*at most 8"):
+        fresh.launch(kernel, 16, 16, x, np.float32(2))

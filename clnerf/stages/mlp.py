@@ -349,14 +349,27 @@ class FusedMLPKernels(Stage):
                          LAYER_ACT=listed(ACTIVATIONS[a] for a in activations),
                          MAX_WIDTH=config.max_width(),
                          **REGISTER_BLOCKS)
-        # staged real16s per sample block: each layer's input, a ones row, its dz
-        rows = sum(i + s + 1 + o for i, s, o in sizes)
+        rows = self.staged_rows(config)
         self.defines["STAGE_VECTORS"] = stage_vectors(self.rt, self.dtype, rows,
                                                       f"the fused MLP {config}")
         self.chunk_blocks = min(FUSED_MAX_CHUNK_BLOCKS, self.defines["STAGE_VECTORS"] // rows)
         self.forward = self.kernel("mlp_forward")
         self.backward = self.kernel("mlp_backward")
         self.sum_partials = self.kernel("dense_sum_partials")
+
+    @staticmethod
+    def staged_rows(config: MLPConfig) -> int:
+        """real16s the backward stages per sample block: each layer's input,
+        a ones row and its dz."""
+        return sum(i + s + 1 + o for i, s, o in config.layer_sizes())
+
+    @classmethod
+    def fits(cls, rt, dtype, config: MLPConfig) -> bool:
+        """Whether one sample block of the backward's staging fits the
+        device's local memory (ngp's colour network in float64 takes 36.75
+        KiB: more than Oclgrind's 32 KiB, or many GPUs' 32-48 KiB)."""
+        stage_bytes = min(STAGE_BYTES, rt.device.local_mem_size)
+        return cls.staged_rows(config) * BLOCK * np.dtype(dtype).itemsize <= stage_bytes
 
 
 class MLP:
@@ -371,7 +384,8 @@ class MLP:
     Args:
         rt: the runtime; dtype: float32 or float64; config: an MLPConfig.
         seed: seed of the parameter initialisation.
-        fused: run the fused kernels (default: when config.fusable()) or the
+        fused: run the fused kernels (default: when config.fusable() and their
+            backward's staging fits the device's local memory) or the
             per-layer ones.
         source: replacement text of kernels/mlp.cl for the fused kernels
             (mutation tests).
@@ -393,7 +407,8 @@ class MLP:
         self.bias_grads = [self.rt.empty(b.shape, self.dtype) for b in self.biases]
         self._capacity = 0  # sample blocks the activation buffers hold
         self._x = self._extra = None  # the inputs of the last forward
-        fused = config.fusable() if fused is None else fused
+        if fused is None:
+            fused = config.fusable() and FusedMLPKernels.fits(self.rt, self.dtype, config)
         self.fused = FusedMLPKernels(self.rt, self.dtype, config, source) if fused else None
 
     @staticmethod
