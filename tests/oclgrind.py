@@ -20,6 +20,11 @@ favour:
 - ``clear`` (zeroing a buffer) writes zeros from the host: that check does
   not count ``clEnqueueFillBuffer`` as initialising memory, so every read
   of a cleared buffer would be reported;
+- the buffers of every launch are held until the queue is finished: the
+  host may release a buffer that a queued kernel still uses (OpenCL deletes
+  it once those commands are done; clnerf drops temporaries that way), but
+  Oclgrind 21.10 hands the memory to the next allocation at once, so the
+  kernel, run later, reads someone else's (uninitialised) bytes;
 - each launched kernel's name is recorded, so a test can tell that every
   kernel in ``kernels/`` ran.
 """
@@ -63,11 +68,17 @@ class GrindRuntime(ProfiledRuntime):
                 else:
                     os.environ[key] = value
         self.launched: set[str] = set()
+        self._in_flight: list = []  # buffers of the launches since the last finish
         self._read = 0
 
-    def launch(self, kernel, *args, **kwargs):
+    def launch(self, kernel, global_size, local_size, *args, **kwargs):
         self.launched.add(kernel.function_name)
-        return super().launch(kernel, *args, **kwargs)
+        self._in_flight += [a for a in args if hasattr(a, "base_data")]
+        return super().launch(kernel, global_size, local_size, *args, **kwargs)
+
+    def finish(self):
+        super().finish()
+        self._in_flight = []
 
     def clear(self, array):
         if array.size:
