@@ -42,7 +42,9 @@ def test_all_devices_leaves_out_simulators_and_labels_by_implementation(monkeypa
     monkeypatch.setattr(runtime, "is_simulator", lambda device: device == devices[0])
     skipped = []
     pairs = devices_from(types.SimpleNamespace(all_devices=True), skipped.append)
-    assert [device for _, device in pairs] == devices[1:]
+    assert sorted(d.int_ptr for _, d in pairs) == sorted(d.int_ptr for d in devices[1:])
+    if pairs and runtime.default_device(devices[1:]) in [d for _, d in pairs]:
+        assert pairs[0][1] == runtime.default_device(devices[1:])  # the others' baseline
     assert len(skipped) == 1 and "simulator" in skipped[0]
     for label, device in pairs:
         assert label.startswith(runtime.implementation_of(device) or "")

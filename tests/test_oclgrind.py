@@ -45,15 +45,22 @@ MODELS = {
 }
 
 
-@pytest.fixture(scope="module")
-def grind(tmp_path_factory):
+LAUNCHED: set[str] = set()  # kernels the tests of this module ran under Oclgrind
+
+
+@pytest.fixture
+def grind(tmp_path):
+    """A fresh Oclgrind context per test: its reports (and its cap on them)
+    are the test's own."""
     try:
         select_device("oclgrind")
     except DeviceError as exc:
         if "oclgrind" in os.environ.get("PYOPENCL_CTX", "").lower():
             pytest.fail(str(exc))
         pytest.skip(str(exc))
-    return GrindRuntime(tmp_path_factory.mktemp("oclgrind") / "oclgrind.log")
+    runtime = GrindRuntime(tmp_path / "oclgrind.log")
+    yield runtime
+    LAUNCHED.update(runtime.launched)
 
 
 def assert_no_reports(grind):
@@ -172,5 +179,5 @@ def test_oclgrind_benchmark_kernels(grind):
 
 def test_oclgrind_ran_every_kernel(grind):
     """The tests above launched every kernel of kernels/ (run them with it)."""
-    missing = kernel_names(kernel_dir()) - grind.launched
+    missing = kernel_names(kernel_dir()) - LAUNCHED
     assert not missing, f"never run under Oclgrind: {sorted(missing)}"

@@ -82,15 +82,17 @@ def sections_from(text: str) -> tuple[str, ...]:
 
 def devices_from(args, log=lambda message: None) -> list:
     """(label, device) pairs: the chosen device (label ""), or every device
-    but the simulators, labelled by implementation ("pocl", "intel") or else
-    by platform and device index ("P-D")."""
+    but the simulators, the default device first (the others are compared
+    with it), labelled by implementation ("pocl", "intel") or else by
+    platform and device index ("P-D")."""
     import pyopencl as cl
 
-    from ..runtime import implementation_of, is_simulator, list_devices, select_device
+    from ..runtime import (default_device, implementation_of, is_simulator, list_devices,
+                           select_device)
 
     if not args.all_devices:
         return [("", select_device(args.device))]
-    list_devices()  # raises DeviceError, with an install hint, when there is none
+    default = default_device(list_devices())  # DeviceError, with an install hint, if none
     pairs = []
     for p, platform in enumerate(cl.get_platforms()):
         try:
@@ -103,7 +105,7 @@ def devices_from(args, log=lambda message: None) -> list:
                 continue
             name = implementation_of(device)
             pairs.append((f"{name}-{d}" if name and d else name or f"{p}-{d}", device))
-    return pairs
+    return sorted(pairs, key=lambda pair: pair[1] != default)
 
 
 def run(args) -> int:
