@@ -18,6 +18,20 @@
 
 #define N_BLOCKS_OUT (INCLUDE_INPUT + 2 * N_FREQS)
 
+/* sin(v), and cos(v) in *cosine: one sincos call (PoCL's vector sincos is
+ * ~1.6x faster than sin and cos apart, the same values), or, built with
+ * SIN_AND_COS_APART, two calls: for Oclgrind 21.10, whose uninitialised-value
+ * check cannot follow sincos's private out pointer (it stops the kernel). */
+inline real16 sine_and_cosine(real16 v, real16* cosine)
+{
+#ifdef SIN_AND_COS_APART
+    *cosine = cos(v);
+    return sin(v);
+#else
+    return sincos(v, cosine);
+#endif
+}
+
 /* Row (of 16 lanes) of feature block j, dimension dim, in block `block` of
  * the output [NB, F, 16]. */
 inline int out_row(int block, int j, int dim, int n_dims)
@@ -41,7 +55,7 @@ __kernel void frequency_encode_forward(const int n_samples, const int n_dims,
         vstore16(value, out_row(block, 0, dim, n_dims), y);
     for (int k = 0; k < N_FREQS; ++k) {
         real16 cosine;
-        const real16 sine = sincos(value * (real)(1 << k), &cosine);
+        const real16 sine = sine_and_cosine(value * (real)(1 << k), &cosine);
         const int j = INCLUDE_INPUT + 2 * k;
         vstore16(sine, out_row(block, j, dim, n_dims), y);
         vstore16(select((real16)0, cosine, valid),
@@ -65,7 +79,7 @@ __kernel void frequency_encode_backward(const int n_samples, const int n_dims,
     for (int k = 0; k < N_FREQS; ++k) {
         const real freq = (real)(1 << k);
         real16 cosine;
-        const real16 sine = sincos(value * freq, &cosine);
+        const real16 sine = sine_and_cosine(value * freq, &cosine);
         const int j = INCLUDE_INPUT + 2 * k;
         grad += freq * (cosine * vload16(out_row(block, j, dim, n_dims), dy) -
                         sine * vload16(out_row(block, j + 1, dim, n_dims), dy));

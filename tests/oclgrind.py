@@ -9,7 +9,7 @@ device, so everything run here is tiny. It writes one report per problem to
 the file named by ``OCLGRIND_LOG``; :meth:`GrindRuntime.reports` returns the
 reports written since it was last called.
 
-Three things differ from a plain :class:`clnerf.runtime.Runtime`, each for a
+Some things differ from a plain :class:`clnerf.runtime.Runtime`, each for a
 limit of Oclgrind 21.10 (the version on PyPI), none of them in the kernels'
 favour:
 
@@ -25,6 +25,16 @@ favour:
   it once those commands are done; clnerf drops temporaries that way), but
   Oclgrind 21.10 hands the memory to the next allocation at once, so the
   kernel, run later, reads someone else's (uninitialised) bytes;
+- programs are built with ``-DSIN_AND_COS_APART``: its uninitialised-value
+  check stops a kernel at a ``sincos`` call whose out pointer is private
+  ("Work item needed to access private memory!": the check stores the
+  cosine's shadow without the work-item that owns it), so the frequency
+  encoding calls ``sin`` and ``cos`` apart here (the same values on PoCL and
+  Intel's runtime; every access around them is the kernel's own);
+- Oclgrind counts its reports per process, not per context: once
+  ``OCLGRIND_MAX_ERRORS`` of them are written, every context made later in
+  the process is silent, so a runtime's reports end in a failure of their
+  own once any log of the process says so;
 - each launched kernel's name is recorded, so a test can tell that every
   kernel in ``kernels/`` ran.
 """
@@ -41,10 +51,11 @@ from clnerf.bench.profiling import ProfiledRuntime
 
 CHECKS = {"OCLGRIND_CHECK_API": "1", "OCLGRIND_DATA_RACES": "1", "OCLGRIND_UNINITIALIZED": "1",
           "OCLGRIND_MAX_ERRORS": "1000"}
-# What Oclgrind writes once it has written OCLGRIND_MAX_ERRORS reports: it is
-# silent from then on, so every later check fails too (it would see nothing).
+# What Oclgrind writes once it has written OCLGRIND_MAX_ERRORS reports (in
+# the process): it is silent from then on, in every context, so every later
+# check fails too (it would see nothing).
 SUPPRESSED = "suppressing further errors"
-BUILD_OPTIONS = ("-cl-opt-disable",)
+BUILD_OPTIONS = ("-cl-opt-disable", "-DSIN_AND_COS_APART")
 
 
 class GrindRuntime(ProfiledRuntime):
@@ -54,9 +65,12 @@ class GrindRuntime(ProfiledRuntime):
     the environment only while this one is.
     """
 
+    logs: list[Path] = []  # the logs of every GrindRuntime of this process
+
     def __init__(self, log: Path):
         self.log = Path(log)
         self.log.write_text("")
+        GrindRuntime.logs.append(self.log)
         saved = {key: os.environ.get(key) for key in [*CHECKS, "OCLGRIND_LOG"]}
         os.environ.update(CHECKS, OCLGRIND_LOG=str(self.log))
         try:
@@ -91,9 +105,11 @@ class GrindRuntime(ProfiledRuntime):
         text = self.log.read_text()
         new, self._read = text[self._read:], len(text)
         reports = [block.strip() for block in re.split(r"\n\s*\n", new) if block.strip()]
-        if SUPPRESSED in text and SUPPRESSED not in new:
-            reports.append(f"Oclgrind stopped reporting earlier ({SUPPRESSED}): nothing "
-                           "run since has been checked")
+        silenced = [log for log in GrindRuntime.logs
+                    if SUPPRESSED not in new and log.exists() and SUPPRESSED in log.read_text()]
+        if silenced:
+            reports.append(f"Oclgrind stopped reporting earlier in this process ({SUPPRESSED}, "
+                           f"in {silenced[0]}): nothing run since has been checked")
         return reports
 
 
