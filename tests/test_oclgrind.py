@@ -23,16 +23,22 @@ import os
 
 import numpy as np
 import pytest
+from mutation import mutated_source
+from oclgrind import SUPPRESSED, GrindRuntime, kernel_names
 
 from clnerf.data.dataset import Split
 from clnerf.errors import DeviceError
 from clnerf.models.renderer import SceneBounds, render_image
-from clnerf.runtime import kernel_dir, select_device
+from clnerf.run.loop import UNBOUNDED_FAR
 from clnerf.run.step import TrainConfig, Trainer, view_renderer
-from mutation import mutated_source
-from oclgrind import GrindRuntime, kernel_names
+from clnerf.runtime import kernel_dir, select_device
 
 BOUNDS = SceneBounds((-1.0, -1.0, -1.0, 1.0, 1.0, 1.0), 0.5, 6.0)
+# The same box as the foreground of an unbounded scene (-DSCENE_CONTRACTION:
+# contracted stratified samples and march), its rays running UNBOUNDED_FAR
+# box diagonals on as training's do.
+CONTRACTED = SceneBounds(BOUNDS.aabb, BOUNDS.near, UNBOUNDED_FAR * 2 * 3 ** 0.5,
+                         contraction=True)
 # The models at tiny sizes: only what kernel arguments carry is smaller, plus
 # the hash grid's levels (4 levels, two dense, two hashed) and the occupancy
 # grid (8^3 cells, one coarse block).
@@ -42,6 +48,15 @@ MODELS = {
                 model_config=dict(n_levels=4, log2_table_size=10, min_resolution=4,
                                   max_resolution=32)),
     "tiny": dict(batch_rays=4, n_samples=8, model_config=dict(width=16, skip=2)),
+}
+# Only the sampler is built otherwise for a contracted scene, so there ngp's
+# networks are narrower and its batch smaller (the fused networks take most
+# of the simulator's time; at the model's widths they run in the bounded case).
+CONTRACTED_MODELS = {
+    "ngp": dict(MODELS["ngp"], batch_rays=4,
+                model_config=dict(MODELS["ngp"]["model_config"], density_width=16,
+                                  colour_width=16)),
+    "tiny": MODELS["tiny"],
 }
 
 
@@ -94,18 +109,34 @@ def test_oclgrind_reports_a_read_past_the_end(grind):
     assert any(r.startswith("Invalid read") and "loss_partial" in r for r in reports), reports
 
 
+def test_oclgrind_silenced_by_an_earlier_context_is_a_failure(grind, tmp_path, monkeypatch):
+    """Oclgrind's cap on reports holds for the whole process: once any
+    context of it has said it suppresses further errors, this one's reports
+    say that nothing is being checked (they would otherwise be empty)."""
+    earlier = tmp_path / "earlier.log"
+    earlier.write_text(f"Oclgrind: 1000 errors generated - {SUPPRESSED}\n")
+    monkeypatch.setattr(GrindRuntime, "logs", [earlier, grind.log])
+    reports = grind.reports()
+    assert len(reports) == 1 and "stopped reporting" in reports[0], reports
+
+
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("scene", ["bounded", "contracted"])
 @pytest.mark.parametrize("model", sorted(MODELS))
-def test_oclgrind_training_steps_and_renders(grind, model, dtype):
-    config = TrainConfig.for_model(model, dtype=dtype, **MODELS[model])
-    trainer = Trainer(grind, tiny_views(dtype), BOUNDS, (1.0, 1.0, 1.0), config)
+def test_oclgrind_training_steps_and_renders(grind, model, scene, dtype):
+    contracted = scene == "contracted"
+    config = TrainConfig.for_model(model, dtype=dtype,
+                                   **(CONTRACTED_MODELS if contracted else MODELS)[model])
+    bounds = CONTRACTED if contracted else BOUNDS
+    trainer = Trainer(grind, tiny_views(dtype), bounds, (1.0, 1.0, 1.0), config)
+    assert trainer.renderer.sampler.contraction == bounds.contraction
     trainer.step()  # with a grid: its first update refreshes every cell (warm-up)
     if trainer.grid is not None:
         trainer.grid.warmup_updates = 1  # the next update refreshes a random share
     trainer.step()
     assert np.isfinite(trainer.last_loss()).all()
     assert_no_reports(grind)
-    renderer = view_renderer(grind, trainer.field, BOUNDS, config, trainer.grid)
+    renderer = view_renderer(grind, trainer.field, bounds, config, trainer.grid)
     intrinsics = (4.0, 4.0, 2.0, 2.0)
     image = render_image(renderer, tiny_views(dtype).poses[0], intrinsics, 4, 4, (1.0, 1.0, 1.0))
     assert np.isfinite(image["color"]).all()
