@@ -97,6 +97,22 @@ def test_flush_can_be_turned_off(rt):
 
 
 # -- each stage is right with values in the denormal range ----------------------------
+# with the flush (float32 built with -cl-denorms-are-zero, the default) and
+# without it: no stage may rely on the flush, nor on its absence.
+
+
+@pytest.fixture(scope="module")
+def keeping_rt(rt):
+    """A runtime whose float32 programs keep IEEE gradual underflow."""
+    if not rt.device.single_fp_config & cl.device_fp_config.DENORM:
+        pytest.skip("the device does not support float32 denormals")
+    return Runtime(rt.device, flush_denormals=False)
+
+
+@pytest.fixture(params=["flush", "keep"])
+def denormal_rt(request, rt):
+    return rt if request.param == "flush" else request.getfixturevalue("keeping_rt")
+
 
 # float32 tolerance for normal-range entries of these small cases: the
 # compositing bound of tests/test_numerics_composite.py for short rays
@@ -105,9 +121,10 @@ COMPOSITE_TOL = (2 * 88 + 16 + 4 * 8) * float(np.finfo(np.float32).eps)
 
 
 @pytest.mark.parametrize("gradient_scale", [1.0, 1e-30, 1e-39, 1e-44])
-def test_composite_with_denormal_transmittance_and_gradients(rt, rng, gradient_scale):
+def test_composite_with_denormal_transmittance_and_gradients(denormal_rt, rng, gradient_scale):
     """Rays that pass an opaque front (tau = 87.5) and continue with T in
     [1e-45, 1e-38], and upstream gradients scaled down to the denormal range."""
+    rt = denormal_rt
     n_rays, k = 16, 64
     dt = np.float32(1 / k)
     t_start = np.tile(np.arange(k, dtype=np.float32) / k, n_rays)
@@ -137,10 +154,11 @@ def test_composite_with_denormal_transmittance_and_gradients(rt, rng, gradient_s
 
 
 @pytest.mark.parametrize("scale", [1e-30, 1e-37, 1e-39, 1e-44])
-def test_dense_layer_backward_with_denormal_gradients(rt, rng, scale):
+def test_dense_layer_backward_with_denormal_gradients(denormal_rt, rng, scale):
     """dy of 1e-30 (normal) down to 1e-44 (deep in the denormal range):
     dx, dW and db agree with float64 to the float32 bound of
     tests/test_mlp.py, or are flushed (absolute error below the floor)."""
+    rt = denormal_rt
     n, width = 64, 32
     x = rng.normal(size=(n, width)).astype(np.float32)
     weight = (rng.uniform(-1, 1, (width, width)) / np.sqrt(width)).astype(np.float32)
@@ -164,9 +182,10 @@ def test_dense_layer_backward_with_denormal_gradients(rt, rng, scale):
         assert err <= tol, (name, err)
 
 
-def test_field_head_with_denormal_densities_and_gradients(rt, rng):
+def test_field_head_with_denormal_densities_and_gradients(denormal_rt, rng):
     """trunc_exp of raw densities in [-103, -87] (sigma from 1e-45 to 1e-38),
     and upstream gradients of 1e-39."""
+    rt = denormal_rt
     n = 256
     rows = rng.normal(0, 3, (n, 4))
     rows[:, 0] = np.linspace(-103, -87, n)
@@ -189,10 +208,11 @@ def test_field_head_with_denormal_densities_and_gradients(rt, rng):
         assert elementwise_rel_err(got, want, flush_floor(np.float32, tol, mult)) <= tol
 
 
-def test_adam_with_denormal_gradients(rt, rng):
+def test_adam_with_denormal_gradients(denormal_rt, rng):
     """Gradients of 1e-39 (and m, v decaying into the denormal range after
     the gradients stop): parameters match float64 Adam; flushed moments are
     zeros, never garbage."""
+    rt = denormal_rt
     n = 128
     p0 = rng.normal(size=n).astype(np.float32)
     grads = [rng.normal(size=n) * 1e-39 for _ in range(5)] + [np.zeros(n)] * 5
