@@ -428,7 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     render.set_defaults(func=cmd_render)
 
     for p in (train, evaluate, render):
-        p.add_argument("--device", help="OpenCL device: P:D indices or a name substring")
+        p.add_argument("--device", help="OpenCL device: pocl (the default), intel, P:D "
+                                    "indices or a name substring")
         p.add_argument("--allow-outside", action="store_true",
                        help="accept image paths outside the dataset folder")
         p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")

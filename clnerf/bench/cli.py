@@ -24,8 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--quick", action="store_true",
                         help="small sizes, built-in scene, under 2 minutes on 2 CPU cores")
     where = parser.add_mutually_exclusive_group()
-    where.add_argument("--device", help="OpenCL device: P:D indices or a name substring "
-                                        "(default: PYOPENCL_CTX, else the first CPU device)")
+    where.add_argument("--device", help="OpenCL device: pocl, intel, P:D indices or a name "
+                                        "substring (default: PYOPENCL_CTX, else PoCL)")
     where.add_argument("--all-devices", action="store_true",
                        help="benchmark every OpenCL device (simulators such as Oclgrind "
                             "excepted) and compare them side by side")
@@ -87,8 +87,13 @@ def devices_from(args, log=lambda message: None) -> list:
     platform and device index ("P-D")."""
     import pyopencl as cl
 
-    from ..runtime import (default_device, implementation_of, is_simulator, list_devices,
-                           select_device)
+    from ..runtime import (
+        default_device,
+        implementation_of,
+        is_simulator,
+        list_devices,
+        select_device,
+    )
 
     if not args.all_devices:
         return [("", select_device(args.device))]
