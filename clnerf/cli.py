@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ClnerfError, DataError, DeviceError, UsageError
+from .errors import ClnerfError, DeviceError, UsageError
+from .outputs.depth_maps import DEPTH_SCALE
 
 DEFAULT_MINUTES = 1.0
 DEBUG_HELP = "show the Python traceback of an error"
@@ -210,21 +211,13 @@ def _refuse_existing_run(out: Path, force: bool):
 
 def cmd_eval(args) -> int:
     """PSNR (and SSIM) of a checkpoint on a dataset split, as one JSON line."""
-    from .data import load_dataset
     from .run.evaluation import evaluate_views
     from .run.saved import load_saved_model
     from .runtime import Runtime
 
     model = load_saved_model(Runtime(args.device), args.checkpoint)
-    scene, trained_on = model.scene, model.run["data"]
-    data_path = args.data if args.data is not None else trained_on["path"]
-    if args.data is None and data_path is not None and not Path(data_path).exists():
-        raise DataError(f"{data_path}: the data this run was trained on is not there any more; "
-                        "give the dataset to evaluate on: clnerf eval CHECKPOINT DATA")
-    dataset = load_dataset(data_path, background=tuple(scene["background"]),
-                           size=(scene["height"], scene["width"]), splits=(args.split,),
-                           allow_outside=args.allow_outside, seed=model.config.seed,
-                           progress=not args.quiet)
+    dataset = model.dataset(args.data, (args.split,), "clnerf eval CHECKPOINT DATA",
+                            args.allow_outside, progress=not args.quiet)
     split = dataset.split(args.split)
     views = np.arange(0, split.num_views, args.views)
     if not args.quiet:
@@ -242,12 +235,14 @@ def cmd_eval(args) -> int:
 
 
 def cmd_render(args) -> int:
-    """Render a checkpoint from given poses or on an orbit."""
+    """Render a checkpoint from given poses or on an orbit: colour, depth
+    (16-bit and a colour-mapped preview) and opacity per view."""
     import imageio.v3 as iio
     from tqdm import tqdm
 
     from .models.renderer import render_image
     from .outputs.camera_paths import cameras_from_file, orbit_poses
+    from .outputs.depth_maps import depth_png, depth_preview, opacity_png, z_depth
     from .run.evaluation import to_uint8
     from .run.saved import load_saved_model
     from .runtime import Runtime
@@ -263,22 +258,47 @@ def cmd_render(args) -> int:
     renderer = model.renderer()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    frames = []
+    frames, depths, saturated = [], [], 0
     for k, (pose, intr) in enumerate(tqdm(list(zip(poses, intrinsics)), unit="view",
                                           disable=args.quiet, leave=False)):
-        image = to_uint8(render_image(renderer, pose, intr, camera["height"], camera["width"],
-                                      model.background)["color"])
+        view = render_image(renderer, pose, intr, camera["height"], camera["width"],
+                            model.background)
+        image = to_uint8(view["color"])
         iio.imwrite(out / f"{k:04d}.png", image)
+        depth = z_depth(view, pose)
+        counts, over = depth_png(depth, args.depth_scale)
+        iio.imwrite(out / f"{k:04d}_depth.png", counts)
+        iio.imwrite(out / f"{k:04d}_opacity.png", opacity_png(view["opacity"]))
         frames.append(image)
+        depths.append(depth)
+        saturated += over
+    if saturated:
+        print(f"clnerf: {saturated} depth pixels lie beyond {65535 / args.depth_scale:g} scene "
+              "units and were written as 65535: give a smaller --depth-scale", file=sys.stderr)
+    found = np.concatenate([d[np.isfinite(d)] for d in depths])
+    near, far = (found.min(), found.max()) if found.size else (0.0, 1.0)
+    for k, depth in enumerate(depths):  # one colour scale for every view
+        iio.imwrite(out / f"{k:04d}_depth_preview.png", depth_preview(depth, near, far))
     if args.video:
         video = Path(args.video)
         if video.suffix.lower() == ".gif":
             iio.imwrite(video, np.stack(frames), duration=1000 / args.fps, loop=0)
         else:
             iio.imwrite(video, np.stack(frames), fps=args.fps)
-    print(json.dumps({"views": len(frames), "out": str(out),
+    print(json.dumps({"views": len(frames), "out": str(out), "depth_scale": args.depth_scale,
+                      "depth_range": [round(float(near), 5), round(float(far), 5)],
                       "video": None if not args.video else str(args.video)}))
     return 0
+
+
+def add_device_and_quiet(parser: argparse.ArgumentParser, debug: bool = False):
+    """Options every command that runs a model takes (``debug``: also
+    --debug, for a command nested below another)."""
+    parser.add_argument("--device", help="OpenCL device: P:D indices or a name substring")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
+    if debug:
+        parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                            help=DEBUG_HELP)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -348,13 +368,20 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--video", type=video_file,
                         help="also write the frames as FILE.gif or FILE.mp4")
     render.add_argument("--fps", type=positive_float, default=24.0)
+    render.add_argument("--depth-scale", type=positive_float, default=DEPTH_SCALE, metavar="K",
+                        help="16-bit depth maps (NNNN_depth.png) hold round(K * z-depth in "
+                             f"scene units), 0 where no surface (default {DEPTH_SCALE:g})")
     render.set_defaults(func=cmd_render)
 
     for p in (train, evaluate, render):
-        p.add_argument("--device", help="OpenCL device: P:D indices or a name substring")
+        add_device_and_quiet(p)
         p.add_argument("--allow-outside", action="store_true",
                        help="accept image paths outside the dataset folder")
-        p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
+
+    # `clnerf export mesh|points` (clnerf/outputs/export.py)
+    from .outputs.export import add_export_command
+
+    add_export_command(sub, common=add_device_and_quiet)
 
     # `clnerf bench`: the benchmark tool (clnerf/bench/, also tools/bench.py)
     from .bench.cli import add_bench_command

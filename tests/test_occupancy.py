@@ -13,13 +13,13 @@ that of the threshold.
 import numpy as np
 import pytest
 import torch
+from host_field import HostField
 from mutation import mutated_source
 
 from clnerf.data import load_dataset
 from clnerf.models.renderer import Renderer, SceneBounds
 from clnerf.oracle import reference as ref
 from clnerf.run.step import TrainConfig, Trainer
-from clnerf.stages.blocked import from_blocked
 from clnerf.stages.occupancy import OCCUPANCY_BLOCK, OccupancyGrid
 from clnerf.stages.rays import Rays
 from clnerf.stages.sampling import PackedSamples, Sampler
@@ -28,22 +28,6 @@ PHILOX_STREAM_MARCH_JITTER = 3  # kernels/common.h
 PHILOX_STREAM_OCCUPANCY = 4
 BOX = (-1.5, -1.0, -0.5, 1.5, 1.0, 1.5)  # not a cube: axes cannot be swapped unnoticed
 CUBE = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5)
-
-
-class HostField:
-    """A field given by numpy functions of positions x [n, 3] in [-1, 1]^3:
-    sigma(x) [n] and rgb(x) [n, 3] (through host copies; for tests)."""
-
-    def __init__(self, rt, dtype, sigma, rgb=None):
-        self.rt, self.dtype, self.sigma, self.rgb = rt, dtype, sigma, rgb
-        self.evaluated = 0  # samples evaluated in all
-
-    def forward(self, positions, directions, n):
-        x = from_blocked(positions.get(), n).astype(np.float64)
-        self.evaluated += n
-        rgb = np.zeros((n, 3)) if self.rgb is None else self.rgb(x)
-        return (self.rt.to_device(self.sigma(x).astype(self.dtype)),
-                self.rt.to_device(rgb.astype(self.dtype)))
 
 
 def blob(x):

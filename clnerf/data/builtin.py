@@ -87,6 +87,19 @@ class Sphere:
     def bounding_sphere(self) -> Sphere:
         return self
 
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance [R] of ``points`` [3, R] to the surface (< 0 inside)."""
+        offset = points - self.centre
+        return np.sqrt(dot(offset, offset)) - self.radius
+
+    def area(self) -> float:
+        return 4 * math.pi * self.radius**2
+
+    def sample_surface(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` points [3, n] uniformly distributed over the surface."""
+        directions = rng.standard_normal((3, n))
+        return self.centre + self.radius * directions / np.sqrt(dot(directions, directions))
+
     def _quadratic(self, origins, directions):
         """(b, b^2 - c) of t^2 + 2 b t + c = 0, the ray meeting the sphere."""
         offset = origins - self.centre
@@ -131,6 +144,27 @@ class Box:
     def bounding_sphere(self) -> Sphere:
         return Sphere(self.centre, float(np.linalg.norm(self.half_size)))
 
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """See :meth:`Sphere.signed_distance`: with q = |local point| - half
+        size per axis, |max(q, 0)| + min(max_a q_a, 0)."""
+        q = np.abs(self.local(points)) - self.half_size
+        outside = np.maximum(q, 0)
+        return np.sqrt(dot(outside, outside)) + np.minimum(q.max(axis=0), 0)
+
+    def area(self) -> float:
+        x, y, z = self.half_size[:, 0]
+        return float(8 * (x * y + y * z + z * x))
+
+    def sample_surface(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """See :meth:`Sphere.sample_surface`: a face picked by its area, then
+        a uniform point on it."""
+        half = self.half_size[:, 0].astype(float)
+        face_areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]])
+        axis = rng.choice(3, n, p=face_areas / face_areas.sum())  # the face's normal axis
+        local = rng.uniform(-1, 1, (3, n)) * half[:, None]
+        local[axis, np.arange(n)] = rng.choice([-1.0, 1.0], n) * half[axis]
+        return self.rotation @ local + self.centre
+
 
 @dataclass
 class Cylinder:
@@ -154,6 +188,28 @@ class Cylinder:
 
     def bounding_sphere(self) -> Sphere:
         return Sphere(self.centre, math.hypot(self.radius, self.half_height))
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """See :meth:`Sphere.signed_distance`: with q = (distance from the
+        axis - radius, |height| - half height), |max(q, 0)| + min(max q, 0)."""
+        offset = points - self.centre
+        q = np.stack([np.hypot(offset[0], offset[1]) - self.radius,
+                      np.abs(offset[2]) - self.half_height])
+        outside = np.maximum(q, 0)
+        return np.hypot(outside[0], outside[1]) + np.minimum(q.max(axis=0), 0)
+
+    def area(self) -> float:
+        return 2 * math.pi * self.radius * (2 * self.half_height + self.radius)
+
+    def sample_surface(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """See :meth:`Sphere.sample_surface`: the side or a cap by area."""
+        side = 2 * self.half_height
+        on_side = rng.uniform(0, side + self.radius, n) < side
+        angle = rng.uniform(0, 2 * math.pi, n)
+        radius = np.where(on_side, self.radius, self.radius * np.sqrt(rng.uniform(0, 1, n)))
+        height = np.where(on_side, rng.uniform(-1, 1, n), rng.choice([-1.0, 1.0], n))
+        return self.centre + np.stack([radius * np.cos(angle), radius * np.sin(angle),
+                                       self.half_height * height])
 
     def _side(self, offset: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """Ray parameter of the entry into the infinite cylinder, where it
@@ -363,6 +419,51 @@ def lit_colour(
 def in_shadow(solids: list[Solid], points: np.ndarray) -> np.ndarray:
     """Whether any solid lies between ``points`` [3, R] and the light, bool [R]."""
     return np.isfinite(np.min([solid.distance(points, LIGHT) for solid in solids], axis=0))
+
+
+def surface_distance(solids: list[Solid], points: np.ndarray) -> np.ndarray:
+    """Distance [R] of ``points`` [3, R] to the scene's surfaces, |min_s
+    signed_distance_s|: exact outside the solids (the distance to the
+    boundary of their union), to the nearest solid's own surface inside."""
+    return np.abs(np.min([solid.shape.signed_distance(points) for solid in solids], axis=0))
+
+
+def surface_samples(solids: list[Solid], n: int, rng: np.random.Generator) -> np.ndarray:
+    """About ``n`` points [3, M] uniformly distributed over the boundary of
+    the union of the solids: each solid's surface sampled in proportion to
+    its area, less the points inside or on another solid (where a solid
+    stands on the table, neither touching face is a surface)."""
+    areas = np.array([solid.shape.area() for solid in solids])
+    counts = np.round(n * areas / areas.sum()).astype(int)
+    kept = []
+    for index, (solid, count) in enumerate(zip(solids, counts)):
+        points = solid.shape.sample_surface(rng, count)
+        others = [s.shape.signed_distance(points) for k, s in enumerate(solids) if k != index]
+        kept.append(points[:, np.min(others, axis=0) > SURFACE_OFFSET])
+    return np.concatenate(kept, axis=1).astype(np.float32)
+
+
+def seen_from(solids: list[Solid], points: np.ndarray, poses: np.ndarray, focal: float,
+              size: int) -> np.ndarray:
+    """Whether each of ``points`` [3, R] (on the surfaces) is seen by at least
+    one of the cameras ``poses`` [N, 4, 4] (``size`` x ``size`` pixels,
+    focal length ``focal``): inside its image and the first thing its ray
+    meets (within SURFACE_OFFSET). bool [R]."""
+    seen = np.zeros(points.shape[1], bool)
+    for pose in poses:
+        eye = pose[:3, 3:].astype(np.float32)
+        offsets = points - eye
+        distance = np.sqrt(dot(offsets, offsets))
+        in_camera = pose[:3, :3].T @ offsets  # the camera looks down its -z axis
+        depth = -in_camera[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            in_image = ((depth > 0) & (np.abs(in_camera[0] / depth) * focal < size / 2)
+                        & (np.abs(in_camera[1] / depth) * focal < size / 2))
+        rays = np.flatnonzero(in_image & ~seen)
+        directions = offsets[:, rays] / distance[rays]
+        first_hit = np.min([solid.distance(eye, directions) for solid in solids], axis=0)
+        seen[rays] = first_hit > distance[rays] - SURFACE_OFFSET
+    return seen
 
 
 def floor_checker(points, normals, colours, cell: float) -> np.ndarray:

@@ -173,32 +173,59 @@ def balanced_chunk(n: int, chunk: int) -> int:
     return -(-per_batch // BLOCK) * BLOCK
 
 
-def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, width: int,
-                 background, chunk: int = 8192) -> dict:
-    """Render one view; returns host arrays color [H, W, 3], opacity and depth [H, W].
+def render_rays(renderer: Renderer, origins, directions, background, chunk: int = 8192) -> dict:
+    """Render R rays given on the host; returns host arrays color [R, 3],
+    opacity [R] and depth [R] (see :class:`clnerf.stages.composite.Composite`).
 
-    cam_to_world: real [4, 4]; intrinsics: (fx, fy, cx, cy); background: real [3].
+    origins, directions: real [R, 3] (unit directions); background: real [3].
     Rays go in batches of :func:`balanced_chunk` (the last one padded with
-    repeated pixels; each ray's result does not depend on its batch).
+    repeated rays; each ray's result does not depend on its batch).
     """
     rt, dtype = renderer.rt, renderer.dtype
-    poses = rt.to_device(np.asarray(cam_to_world, dtype)[None])
-    intr = rt.to_device(np.asarray(intrinsics, dtype)[None])
+    origins, directions = np.asarray(origins, dtype), np.asarray(directions, dtype)
     bg = rt.to_device(np.asarray(background, dtype))
-    n = height * width
+    n = origins.shape[0]
     batch = balanced_chunk(n, chunk)
     color = np.empty((n, 3), dtype)
     opacity = np.empty(n, dtype)
     depth = np.empty(n, dtype)
-    image_index = rt.to_device(np.zeros(batch, np.int32))
     for start in range(0, n, batch):
         stop = min(n, start + batch)
-        pixels = np.arange(start, start + batch, dtype=np.int32) % n  # fixed batch size
-        o, d = renderer.rays.from_pixels(image_index, rt.to_device(pixels), poses, intr, width)
-        c, a, z = renderer.forward(o, d, bg)
+        rays = np.arange(start, start + batch) % n  # fixed batch size
+        c, a, z = renderer.forward(rt.to_device(origins[rays]), rt.to_device(directions[rays]),
+                                   bg)
         m = stop - start
         color[start:stop] = c.get()[:m]
         opacity[start:stop] = a.get()[:m]
         depth[start:stop] = z.get()[:m]
-    return {"color": color.reshape(height, width, 3), "opacity": opacity.reshape(height, width),
-            "depth": depth.reshape(height, width)}
+    return {"color": color, "opacity": opacity, "depth": depth}
+
+
+def pixel_rays(renderer: Renderer, cam_to_world, intrinsics, height: int, width: int):
+    """Origins and unit directions, host arrays real [H * W, 3], of the rays
+    through every pixel of a view, row by row (:meth:`Rays.from_pixels`).
+
+    cam_to_world: real [4, 4]; intrinsics: (fx, fy, cx, cy).
+    """
+    rt, dtype = renderer.rt, renderer.dtype
+    n = height * width
+    origins, directions = renderer.rays.from_pixels(
+        rt.to_device(np.zeros(n, np.int32)), rt.to_device(np.arange(n, dtype=np.int32)),
+        rt.to_device(np.asarray(cam_to_world, dtype)[None]),
+        rt.to_device(np.asarray(intrinsics, dtype)[None]), width)
+    return origins.get(), directions.get()
+
+
+def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, width: int,
+                 background, chunk: int = 8192) -> dict:
+    """Render one view; returns host arrays color [H, W, 3], opacity and
+    depth [H, W] and the unit ray directions [H, W, 3] (world frame).
+
+    cam_to_world: real [4, 4]; intrinsics: (fx, fy, cx, cy); background: real [3].
+    """
+    origins, directions = pixel_rays(renderer, cam_to_world, intrinsics, height, width)
+    image = render_rays(renderer, origins, directions, background, chunk)
+    return {"color": image["color"].reshape(height, width, 3),
+            "opacity": image["opacity"].reshape(height, width),
+            "depth": image["depth"].reshape(height, width),
+            "directions": directions.reshape(height, width, 3)}

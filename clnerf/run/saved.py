@@ -8,11 +8,12 @@ rendered.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from ..errors import DataError
 from ..models import MODELS
 from ..models.renderer import Renderer, SceneBounds
 from .checkpoint import load_checkpoint, restore_grid, restore_parameters
@@ -51,9 +52,28 @@ class SavedModel:
     def background(self) -> np.ndarray:
         return np.asarray(self.scene["background"], np.float32)
 
-    def renderer(self) -> Renderer:
-        """The view renderer the run evaluated with."""
-        return view_renderer(self.field.rt, self.field, self.bounds, self.config, self.grid)
+    def dataset(self, data, splits, usage: str, allow_outside: bool = False,
+                progress: bool = True):
+        """The dataset ``data`` (None: the data the run was trained on) with
+        the ``splits`` asked for, at the model's resolution and background;
+        DataError, with ``usage`` as the hint, when the training data is gone."""
+        from ..data import load_dataset
+
+        path = data if data is not None else self.run["data"]["path"]
+        if data is None and path is not None and not Path(path).exists():
+            raise DataError(f"{path}: the data this run was trained on is not there any more; "
+                            f"give the dataset: {usage}")
+        scene = self.scene
+        return load_dataset(path, background=tuple(scene["background"]),
+                            size=(scene["height"], scene["width"]), splits=splits,
+                            allow_outside=allow_outside, seed=self.config.seed,
+                            progress=progress)
+
+    def renderer(self, near: float | None = None) -> Renderer:
+        """The view renderer the run evaluated with; ``near`` replaces the
+        scene's near plane (0 for rays that start inside the box)."""
+        bounds = self.bounds if near is None else replace(self.bounds, near=near)
+        return view_renderer(self.field.rt, self.field, bounds, self.config, self.grid)
 
 
 def load_saved_model(rt, path) -> SavedModel:

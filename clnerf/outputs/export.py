@@ -1,0 +1,127 @@
+"""``clnerf export mesh`` and ``clnerf export points``: the command line of
+the geometry exports (:mod:`clnerf.outputs.mesh`, :mod:`clnerf.outputs.points`)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import sys
+from pathlib import Path
+
+from ..errors import ClnerfError, UsageError
+
+LIBRARIES = {"skimage": "scikit-image", "trimesh": "trimesh", "scipy": "scipy"}
+
+
+def require_libraries():
+    """ClnerfError naming the export extra when a library it needs is missing."""
+    missing = [name for module, name in LIBRARIES.items() if importlib.util.find_spec(module) is None]
+    if missing:
+        raise ClnerfError(f"clnerf export needs {', '.join(missing)}: "
+                          "pip install 'clnerf[export]'")
+
+
+def cmd_export_mesh(args) -> int:
+    from ..run.saved import load_saved_model
+    from ..runtime import Runtime
+    from .mesh import MESH_FORMATS, export_mesh
+
+    for out in args.out:
+        if Path(out).suffix.lower() not in MESH_FORMATS:
+            raise UsageError(f"--out {out}: expected a .ply or .obj file name")
+    require_libraries()
+    model = load_saved_model(Runtime(args.device), args.checkpoint)
+    result = export_mesh(model, [Path(out) for out in args.out], args.resolution,
+                         args.threshold, args.box, progress=not args.quiet)
+    if not args.quiet:
+        lo, hi = result["bounding_box"][:3], result["bounding_box"][3:]
+        print(f"clnerf: mesh of {result['triangles']} triangles ({result['vertices']} "
+              f"vertices) at density {result['threshold']:.4g}, bounding box {lo} to {hi}, "
+              f"written to {', '.join(result['out'])}", file=sys.stderr)
+    print(json.dumps({"checkpoint": model.path, **result}))
+    return 0
+
+
+def cmd_export_points(args) -> int:
+    from ..run.saved import load_saved_model
+    from ..runtime import Runtime
+    from .points import export_points, view_indices
+
+    if Path(args.out).suffix.lower() != ".ply":
+        raise UsageError(f"--out {args.out}: expected a .ply file name")
+    require_libraries()
+    model = load_saved_model(Runtime(args.device), args.checkpoint)
+    dataset = model.dataset(args.data, ("train",), "clnerf export points RUN DATA",
+                            args.allow_outside, progress=not args.quiet)
+    views = view_indices(args.views, dataset.train.num_views)
+    result = export_points(model, dataset.train, views, Path(args.out), args.box,
+                           args.max_points, progress=not args.quiet)
+    if not args.quiet:
+        print(f"clnerf: {result['points']} points from {result['views']} training views of "
+              f"{dataset.name}, written to {result['out']}", file=sys.stderr)
+    print(json.dumps({"checkpoint": model.path, **result}))
+    return 0
+
+
+def finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text}")
+    return value
+
+
+def add_export_command(sub, common):
+    """The ``export`` subcommand and its ``mesh`` and ``points`` commands;
+    ``common(parser, debug=True)`` adds the options every command shares."""
+    from ..cli import positive_float, positive_int
+    from .mesh import DEFAULT_RESOLUTION
+
+    export = sub.add_parser("export", help="geometry of a trained field: a mesh or a point cloud",
+                            description="Geometry of a trained field. Needs the export extra: "
+                                        "pip install 'clnerf[export]'.")
+    kinds = export.add_subparsers(dest="kind", required=True)
+    box_help = ("the part of the scene to export, world units (default: the run's scene "
+                "box; a box reaching past it is cut to it)")
+
+    mesh = kinds.add_parser("mesh", help="marching-cubes mesh of the density, vertex colours",
+                            description="The density field sampled on a lattice over the "
+                                        "occupied part of the box, surfaced by marching cubes, "
+                                        "coloured by what a camera looking along each vertex "
+                                        "normal sees.")
+    mesh.add_argument("checkpoint", help="checkpoint.npz or its run folder")
+    mesh.add_argument("--out", required=True, action="append", metavar="FILE",
+                      help="a .ply (binary) or .obj file; repeat for both")
+    mesh.add_argument("--resolution", type=positive_int, default=DEFAULT_RESOLUTION,
+                      metavar="N", help="lattice points along the longest side of the occupied "
+                                        f"box (default {DEFAULT_RESOLUTION}; N^3 at most)")
+    mesh.add_argument("--threshold", type=positive_float, metavar="SIGMA",
+                      help="the density (per world unit) of the surface (default: the density "
+                           "at which one march step of the run is half opaque)")
+    mesh.set_defaults(func=cmd_export_mesh)
+
+    points = kinds.add_parser("points", help="a coloured point per opaque training pixel",
+                              description="One coloured point per training pixel whose ray is "
+                                          "opaque (opacity > 0.5), at its rendered depth.")
+    points.add_argument("checkpoint", help="checkpoint.npz or its run folder")
+    points.add_argument("data", nargs="?", default=None,
+                        help="the dataset (default: the data the run was trained on)")
+    points.add_argument("--out", required=True, metavar="FILE.ply")
+    points.add_argument("--views", metavar="LIST",
+                        help="training views to use: indices and slices, e.g. 0,4,9 or ::10 "
+                             "(default: all)")
+    points.add_argument("--max-points", type=positive_int, metavar="N",
+                        help="keep a uniform random subset of N points")
+    points.add_argument("--allow-outside", action="store_true",
+                        help="accept image paths outside the dataset folder")
+    points.set_defaults(func=cmd_export_points)
+
+    for command in (mesh, points):
+        command.add_argument("--box", type=finite_float, nargs=6,
+                             metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                             help=box_help)
+        common(command, debug=True)

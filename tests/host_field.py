@@ -1,0 +1,22 @@
+"""A field given by numpy functions, for tests of what runs a field
+(occupancy grid, renderer, exports) without training one."""
+
+import numpy as np
+
+from clnerf.stages.blocked import from_blocked
+
+
+class HostField:
+    """A field given by numpy functions of positions x [n, 3] in [-1, 1]^3:
+    sigma(x) [n] and rgb(x) [n, 3] (through host copies; for tests)."""
+
+    def __init__(self, rt, dtype, sigma, rgb=None):
+        self.rt, self.dtype, self.sigma, self.rgb = rt, dtype, sigma, rgb
+        self.evaluated = 0  # samples evaluated in all
+
+    def forward(self, positions, directions, n):
+        x = from_blocked(positions.get(), n).astype(np.float64)
+        self.evaluated += n
+        rgb = np.zeros((n, 3)) if self.rgb is None else self.rgb(x)
+        return (self.rt.to_device(self.sigma(x).astype(self.dtype)),
+                self.rt.to_device(rgb.astype(self.dtype)))
