@@ -60,8 +60,15 @@ def test_render_orbit_and_gif(trained, tmp_path, capsys):
     result = run_cli(capsys, "render", trained, "--orbit", 3, "--out", tmp_path / "frames",
                      "--video", gif, "--quiet")
     assert result["views"] == 3
-    frames = sorted((tmp_path / "frames").glob("*.png"))
+    frames = sorted((tmp_path / "frames").glob("[0-9][0-9][0-9][0-9].png"))
     assert len(frames) == 3 and iio.imread(frames[0]).shape == (100, 100, 3)
+    for suffix, shape, dtype in (("_depth", (100, 100), np.uint16),
+                                 ("_depth_preview", (100, 100, 3), np.uint8),
+                                 ("_opacity", (100, 100), np.uint8)):
+        maps = sorted((tmp_path / "frames").glob(f"*{suffix}.png"))
+        assert len(maps) == 3, suffix
+        image = iio.imread(maps[0])
+        assert image.shape == shape and image.dtype == dtype, suffix
     assert iio.imread(gif).shape[0] == 3
     # an orbit looks at the scene: the frames differ and are not all background
     a, b = (iio.imread(f).astype(float) for f in frames[:2])

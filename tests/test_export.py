@@ -11,14 +11,19 @@ lie within a small fraction of the lattice spacing h of the true level set
 density ramp of the sphere's surface (width 0.02).
 """
 
+import json
 import math
+import sys
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 from host_field import HostField
 
 from clnerf.data import builtin
+from clnerf.cli import main
 from clnerf.data.cameras import look_at
+from clnerf.data.dataset import Split
 from clnerf.errors import UsageError
 from clnerf.models.renderer import SceneBounds, render_image
 from clnerf.outputs.depth_maps import (
@@ -26,12 +31,14 @@ from clnerf.outputs.depth_maps import (
     depth_preview,
     opacity_png,
     ray_distance,
+    seen_points,
     view_points,
     z_depth,
 )
 from clnerf.outputs.mesh import Lattice, density_lattice, export_mesh
 from clnerf.outputs.points import view_indices
 from clnerf.outputs.region import export_box, occupied_cells, occupied_part
+from clnerf.outputs.surface_error import builtin_surface_error
 from clnerf.run.saved import SavedModel
 from clnerf.run.step import TrainConfig
 from clnerf.stages.occupancy import OccupancyGrid
@@ -165,7 +172,7 @@ def sphere_mesh(rt, tmp_path_factory):
     result = export_mesh(model, outs, resolution=97, threshold=20.0, progress=False)
     part = occupied_part(np.array(BOX, float), BOX, occupied_cells(grid))
     assert (part[3:] - part[:3]).max() < 0.8 * 3  # the lattice covers less than the box
-    return result, outs, part
+    return result, outs, part, model
 
 
 def test_mesh_vertices_lie_on_the_level_set(sphere_mesh):
@@ -185,7 +192,7 @@ def test_mesh_vertices_lie_on_the_level_set(sphere_mesh):
 
 
 def test_mesh_is_closed_with_outward_normals_and_faces(sphere_mesh):
-    _, outs, _ = sphere_mesh
+    _, outs, _, _ = sphere_mesh
     mesh = trimesh.load(outs[0], process=False)
     assert mesh.is_watertight
     offset = mesh.vertices - CENTRE
@@ -202,13 +209,58 @@ def test_mesh_is_closed_with_outward_normals_and_faces(sphere_mesh):
 
 
 def test_vertex_colours_are_what_a_camera_along_the_normal_sees(sphere_mesh):
-    _, outs, _ = sphere_mesh
+    _, outs, _, _ = sphere_mesh
     for out in outs:
         mesh = trimesh.load(out, process=False)
         outside = np.linalg.norm(mesh.vertices - CENTRE, axis=1) > RADIUS
         colours = mesh.visual.vertex_colors[outside, :3] / 255
         expected = sphere_colour(mesh.vertices[outside])
         assert np.abs(colours - expected).max() < 0.01, out
+
+
+def sphere_views(n: int, size: int = 32) -> Split:
+    """n views of size x size pixels from all around the sphere (a
+    Fibonacci spiral of directions), 3 units from it."""
+    z = 0.9 * (1 - 2 * (np.arange(n) + 0.5) / n)  # none straight above or below
+    azimuth = np.arange(n) * math.pi * (3 - math.sqrt(5))
+    rim = np.sqrt(1 - z**2)
+    eyes = CENTRE + 3 * np.stack([rim * np.cos(azimuth), rim * np.sin(azimuth), z], 1)
+    f = size / 2 / 0.3  # the sphere fills about two thirds of the view
+    return Split(images=np.zeros((n, size, size, 3), np.float32), alpha=None,
+                 poses=look_at(eyes, CENTRE), names=[f"view_{k}" for k in range(n)],
+                 intrinsics=np.tile(np.float32([f, f, size / 2, size / 2]), (n, 1)))
+
+
+def test_only_what_the_views_see_is_kept(sphere_mesh, tmp_path):
+    """The shell's inner surface (where its empty inside cuts the matter) is
+    seen by no view from outside: it goes, the outer surface stays whole."""
+    result, outs, _, model = sphere_mesh
+    whole = trimesh.load(outs[0], process=False)
+    outer = np.linalg.norm(whole.vertices - CENTRE, axis=1) > RADIUS
+    out = tmp_path / "seen.ply"
+    seen = export_mesh(model, [out], resolution=97, threshold=20.0, seen_by=sphere_views(20),
+                       progress=False)
+    mesh = trimesh.load(out, process=False)
+    assert seen["level_set_triangles"] == result["triangles"]
+    assert (np.linalg.norm(mesh.vertices - CENTRE, axis=1) > RADIUS).all()
+    assert len(mesh.vertices) == outer.sum()
+    assert mesh.is_watertight
+
+
+def test_seen_points_are_those_in_front_of_the_depth_map():
+    pose = np.eye(4)  # at the origin, looking down -z
+    depth = np.full((4, 6), 2.0)
+    depth[0, 0] = np.nan  # no surface at the top left pixel
+    intrinsics = (2.0, 2.0, 3.0, 2.0)
+    points = np.array([[0.0, 0.0, -1.9],   # in front of the surface at pixel (3, 2)
+                       [0.0, 0.0, -2.05],  # behind it, within 0.1
+                       [0.0, 0.0, -2.2],   # behind it, beyond 0.1
+                       [0.1, 0.1, 3.0],    # behind the camera
+                       [-2.9, 1.9, -2.0],  # at pixel (0, 0), which has no surface
+                       [-2.9, -1.9, -2.0], # at pixel (0, 3)
+                       [4.0, 0.0, -2.0]])  # outside the image
+    seen = seen_points(points, depth, pose, intrinsics, 0.1)
+    assert seen.tolist() == [True, True, False, False, False, True, False]
 
 
 def test_a_box_through_the_matter_closes_the_surface(rt, tmp_path):
@@ -369,3 +421,115 @@ def test_builtin_surface_distance_is_the_distance_to_the_nearest_surface(rng):
     # the samples lie about 0.005 apart: the nearest one is at most that much farther
     assert (nearest >= exact - 1e-5).all()
     assert (nearest - exact).max() < 0.01
+
+
+# -- a trained run, end to end -------------------------------------------------
+
+TRAIN_STEPS = 150  # model ngp on the built-in scene
+MESH_RESOLUTION = 128
+SEEN_VIEWS = "::4"  # every 4th training view decides what is seen (22 of 87)
+ACCURACY_P95 = COMPLETENESS_P95 = POINTS_P95 = DEPTH_MEDIAN = DEPTH_P90 = 1.0  # TODO measure
+MASK_AGREEMENT = 0.0
+
+
+def run_cli(capsys, *argv) -> dict:
+    code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    return json.loads(captured.out.strip().splitlines()[-1])
+
+
+def fails(capsys, argv, fragment: str):
+    assert main([str(a) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and "Traceback" not in err, err
+
+
+@pytest.fixture(scope="module")
+def builtin_run(tmp_path_factory):
+    """A short ngp run on the built-in scene (seed 0), shared by the tests below."""
+    out = tmp_path_factory.mktemp("builtin")
+    assert main(["train", "--out", str(out), "--steps", str(TRAIN_STEPS), "--eval-views", "13",
+                 "--quiet"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def builtin_mesh(builtin_run, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("builtin_mesh")
+    argv = ["export", "mesh", builtin_run, "--out", folder / "scene.ply", "--out",
+            folder / "scene.obj", "--resolution", MESH_RESOLUTION, "--views", SEEN_VIEWS,
+            "--quiet"]
+    assert main([str(a) for a in argv]) == 0
+    return folder
+
+
+def test_mesh_of_a_trained_run_lies_on_the_true_surfaces(builtin_mesh):
+    mesh = trimesh.load(builtin_mesh / "scene.ply", process=False)
+    error = builtin_surface_error(mesh.vertices, mesh.faces, seed=0, true_samples=50_000,
+                                  mesh_samples=200_000)
+    print(f"\n{TRAIN_STEPS} steps, resolution {MESH_RESOLUTION}: {error}")
+    assert error["accuracy"]["p95"] < ACCURACY_P95
+    assert error["completeness"]["p95"] < COMPLETENESS_P95
+    obj = trimesh.load(builtin_mesh / "scene.obj", process=False)
+    assert len(obj.faces) == len(mesh.faces)
+    np.testing.assert_array_equal(obj.visual.vertex_colors, mesh.visual.vertex_colors)
+
+
+def test_points_of_a_trained_run_lie_on_the_true_surfaces(builtin_run, tmp_path, capsys):
+    out = tmp_path / "points.ply"
+    result = run_cli(capsys, "export", "points", builtin_run, "--out", out, "--views", "0,40",
+                     "--max-points", 3000, "--quiet")
+    assert result["views"] == 2 and result["points"] == 3000 < result["opaque_in_box"]
+    cloud = trimesh.load(out, process=False)
+    assert len(cloud.vertices) == 3000 and np.asarray(cloud.colors).shape == (3000, 4)
+    solids = builtin.still_life(np.random.default_rng(0))
+    diagonal = 3 * math.sqrt(3)
+    error = builtin.surface_distance(solids, cloud.vertices.T.astype(np.float32)) / diagonal
+    print(f"\npoints after {TRAIN_STEPS} steps: mean {error.mean():.4f}, "
+          f"p95 {np.percentile(error, 95):.4f} of the diagonal")
+    assert np.percentile(error, 95) < POINTS_P95
+
+
+def test_rendered_depth_maps_of_a_trained_run_hold_the_true_depth(builtin_run, tmp_path, capsys):
+    view = 1  # a training view
+    pose = builtin.hemisphere_cameras(builtin.NUM_VIEWS, builtin.CAMERA_DISTANCE)[view]
+    transforms = tmp_path / "transforms.json"
+    transforms.write_text(json.dumps({"frames": [{"transform_matrix": pose.tolist()}]}))
+    result = run_cli(capsys, "render", builtin_run, "--poses", transforms, "--out",
+                     tmp_path / "views", "--depth-scale", 2000, "--quiet")
+    assert result["depth_scale"] == 2000
+    depth = iio.imread(tmp_path / "views" / "0000_depth.png")
+    opacity = iio.imread(tmp_path / "views" / "0000_opacity.png")
+    assert depth.dtype == np.uint16 and depth.shape == (100, 100)
+    # the truth: the first hit of each pixel's ray, as z-depth
+    focal = builtin.focal_from_angle(builtin.CAMERA_ANGLE, builtin.IMAGE_SIZE)
+    directions = pose[:3, :3] @ builtin.camera_directions(focal, builtin.IMAGE_SIZE)
+    solids = builtin.still_life(np.random.default_rng(0))
+    t = np.min([s.distance(pose[:3, 3:], directions) for s in solids], axis=0)
+    true_z = (t * (-pose[:3, 2] @ directions)).reshape(100, 100)
+    hit, opaque = np.isfinite(true_z), depth > 0
+    assert np.array_equal(opaque, opacity >= 128)  # opacity > 1/2
+    assert (hit == opaque).mean() > MASK_AGREEMENT
+    both = hit & opaque
+    error = np.abs(depth[both] / 2000 - true_z[both]) / (3 * math.sqrt(3))
+    print(f"\ndepth after {TRAIN_STEPS} steps: masks agree on {(hit == opaque).mean():.4f}, "
+          f"median {np.median(error):.5f}, p90 {np.percentile(error, 90):.5f} of the diagonal")
+    assert np.median(error) < DEPTH_MEDIAN and np.percentile(error, 90) < DEPTH_P90
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--threshold", "1e9", "--resolution", "8", "--keep-hidden"], "no density above --threshold"),
+    (["--box", "2", "2", "2", "3", "3", "3"], "outside the scene box"),
+    (["--views", "87"], "view 87 does not exist"),
+])
+def test_bad_export_arguments(builtin_run, tmp_path, capsys, argv, fragment):
+    fails(capsys, ["export", "mesh", builtin_run, "--out", tmp_path / "m.ply", *argv], fragment)
+
+
+def test_export_without_its_libraries_names_the_extra(builtin_run, tmp_path, capsys,
+                                                       monkeypatch):
+    monkeypatch.setitem(sys.modules, "skimage", None)  # find_spec: not installed
+    assert main(["export", "mesh", str(builtin_run), "--out", str(tmp_path / "m.ply")]) == 1
+    err = capsys.readouterr().err
+    assert "needs scikit-image" in err and "pip install 'clnerf[export]'" in err

@@ -49,6 +49,33 @@ def view_points(image: dict, cam_to_world, background):
     return points, np.clip(colours, 0, 1)
 
 
+def seen_points(points: np.ndarray, depth: np.ndarray, cam_to_world, intrinsics,
+                tolerance: float) -> np.ndarray:
+    """Whether a view sees each of ``points`` float [P, 3]: the point
+    projects into the image onto a pixel whose z-depth map ``depth`` [H, W]
+    has a surface, and lies at most ``tolerance`` behind it. bool [P].
+
+    The projection inverts kernels/rays.cl: camera coordinates c = R^T (p -
+    t), z = -c_z, u = cx + fx c_x / z, v = cy - fy c_y / z; the pixel is
+    (floor u, floor v).
+    """
+    pose = np.asarray(cam_to_world, float)
+    fx, fy, cx, cy = (float(k) for k in intrinsics)
+    camera = (points - pose[:3, 3]) @ pose[:3, :3]
+    z = -camera[:, 2]
+    height, width = depth.shape
+    seen = np.zeros(len(points), bool)
+    ahead = np.flatnonzero(z > 0)
+    u = np.floor(cx + fx * camera[ahead, 0] / z[ahead])
+    v = np.floor(cy - fy * camera[ahead, 1] / z[ahead])
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    ahead, u, v = ahead[inside], u[inside].astype(int), v[inside].astype(int)
+    surface = depth[v, u]
+    with np.errstate(invalid="ignore"):
+        seen[ahead] = z[ahead] <= surface + tolerance  # False where surface is NaN
+    return seen
+
+
 def depth_png(depth: np.ndarray, scale: float = DEPTH_SCALE) -> tuple[np.ndarray, int]:
     """A 16-bit depth image: round(depth * scale), 0 where there is no
     surface (NaN); depths beyond 65535 / scale saturate. Returns (uint16

@@ -10,7 +10,7 @@ import math
 import sys
 from pathlib import Path
 
-from ..errors import ClnerfError, UsageError
+from ..errors import ClnerfError
 
 LIBRARIES = {"skimage": "scikit-image", "trimesh": "trimesh", "scipy": "scipy"}
 
@@ -26,15 +26,15 @@ def require_libraries():
 def cmd_export_mesh(args) -> int:
     from ..run.saved import load_saved_model
     from ..runtime import Runtime
-    from .mesh import MESH_FORMATS, export_mesh
+    from .mesh import export_mesh
 
-    for out in args.out:
-        if Path(out).suffix.lower() not in MESH_FORMATS:
-            raise UsageError(f"--out {out}: expected a .ply or .obj file name")
     require_libraries()
     model = load_saved_model(Runtime(args.device), args.checkpoint)
-    result = export_mesh(model, [Path(out) for out in args.out], args.resolution,
-                         args.threshold, args.box, progress=not args.quiet)
+    seen_by = None
+    if not args.keep_hidden:
+        seen_by, _ = training_views(model, args, "clnerf export mesh RUN DATA (or --keep-hidden)")
+    result = export_mesh(model, args.out, args.resolution, args.threshold, args.box, seen_by,
+                         progress=not args.quiet)
     if not args.quiet:
         lo, hi = result["bounding_box"][:3], result["bounding_box"][3:]
         print(f"clnerf: mesh of {result['triangles']} triangles ({result['vertices']} "
@@ -47,22 +47,47 @@ def cmd_export_mesh(args) -> int:
 def cmd_export_points(args) -> int:
     from ..run.saved import load_saved_model
     from ..runtime import Runtime
-    from .points import export_points, view_indices
+    from .points import export_points
 
-    if Path(args.out).suffix.lower() != ".ply":
-        raise UsageError(f"--out {args.out}: expected a .ply file name")
     require_libraries()
     model = load_saved_model(Runtime(args.device), args.checkpoint)
-    dataset = model.dataset(args.data, ("train",), "clnerf export points RUN DATA",
-                            args.allow_outside, progress=not args.quiet)
-    views = view_indices(args.views, dataset.train.num_views)
-    result = export_points(model, dataset.train, views, Path(args.out), args.box,
-                           args.max_points, progress=not args.quiet)
+    views, name = training_views(model, args, "clnerf export points RUN DATA")
+    result = export_points(model, views, args.out, args.box, args.max_points,
+                           progress=not args.quiet)
     if not args.quiet:
         print(f"clnerf: {result['points']} points from {result['views']} training views of "
-              f"{dataset.name}, written to {result['out']}", file=sys.stderr)
+              f"{name}, written to {result['out']}", file=sys.stderr)
     print(json.dumps({"checkpoint": model.path, **result}))
     return 0
+
+
+def training_views(model, args, usage: str):
+    """The training views ``--views`` picks (a Split) of the run's data (or
+    DATA), and the data's name."""
+    from .points import view_indices
+
+    dataset = model.dataset(args.data, ("train",), usage, args.allow_outside,
+                            progress=not args.quiet)
+    return dataset.train.select(view_indices(args.views, dataset.train.num_views)), dataset.name
+
+
+def file_of(suffixes: tuple):
+    """An argparse type: a path whose suffix is one of ``suffixes``."""
+    def check(text: str) -> Path:
+        if Path(text).suffix.lower() not in suffixes:
+            raise argparse.ArgumentTypeError(f"--out {text}: expected a {' or '.join(suffixes)} "
+                                             "file name")
+        return Path(text)
+    return check
+
+
+def lattice_resolution(text: str) -> int:
+    from ..cli import positive_int
+
+    value = positive_int(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 2, got {text}")
+    return value
 
 
 def finite_float(text: str) -> float:
@@ -79,7 +104,7 @@ def add_export_command(sub, common):
     """The ``export`` subcommand and its ``mesh`` and ``points`` commands;
     ``common(parser, debug=True)`` adds the options every command shares."""
     from ..cli import positive_float, positive_int
-    from .mesh import DEFAULT_RESOLUTION
+    from .mesh import DEFAULT_RESOLUTION, MESH_FORMATS
 
     export = sub.add_parser("export", help="geometry of a trained field: a mesh or a point cloud",
                             description="Geometry of a trained field. Needs the export extra: "
@@ -94,14 +119,22 @@ def add_export_command(sub, common):
                                         "coloured by what a camera looking along each vertex "
                                         "normal sees.")
     mesh.add_argument("checkpoint", help="checkpoint.npz or its run folder")
+    mesh.add_argument("data", nargs="?", default=None,
+                      help="the dataset whose training views decide what is seen (default: "
+                           "the data the run was trained on)")
     mesh.add_argument("--out", required=True, action="append", metavar="FILE",
+                      type=file_of(MESH_FORMATS),
                       help="a .ply (binary) or .obj file; repeat for both")
-    mesh.add_argument("--resolution", type=positive_int, default=DEFAULT_RESOLUTION,
+    mesh.add_argument("--resolution", type=lattice_resolution, default=DEFAULT_RESOLUTION,
                       metavar="N", help="lattice points along the longest side of the occupied "
                                         f"box (default {DEFAULT_RESOLUTION}; N^3 at most)")
     mesh.add_argument("--threshold", type=positive_float, metavar="SIGMA",
                       help="the density (per world unit) of the surface (default: the density "
-                           "at which one march step of the run is half opaque)")
+                           "at which one march step of the run is 10%% opaque, ~21 for a box "
+                           "of side 3)")
+    mesh.add_argument("--keep-hidden", action="store_true",
+                      help="keep the whole closed surface, also what no training view sees "
+                           "(inside solids, below them); needs no data")
     mesh.set_defaults(func=cmd_export_mesh)
 
     points = kinds.add_parser("points", help="a coloured point per opaque training pixel",
@@ -110,18 +143,19 @@ def add_export_command(sub, common):
     points.add_argument("checkpoint", help="checkpoint.npz or its run folder")
     points.add_argument("data", nargs="?", default=None,
                         help="the dataset (default: the data the run was trained on)")
-    points.add_argument("--out", required=True, metavar="FILE.ply")
-    points.add_argument("--views", metavar="LIST",
-                        help="training views to use: indices and slices, e.g. 0,4,9 or ::10 "
-                             "(default: all)")
+    points.add_argument("--out", required=True, metavar="FILE.ply", type=file_of((".ply",)),
+                        help="binary PLY: x, y, z and red, green, blue per point")
     points.add_argument("--max-points", type=positive_int, metavar="N",
                         help="keep a uniform random subset of N points")
-    points.add_argument("--allow-outside", action="store_true",
-                        help="accept image paths outside the dataset folder")
     points.set_defaults(func=cmd_export_points)
 
     for command in (mesh, points):
         command.add_argument("--box", type=finite_float, nargs=6,
                              metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
                              help=box_help)
+        command.add_argument("--views", metavar="LIST",
+                             help="training views to use: indices and slices, e.g. 0,4,9 or "
+                                  "::10 (default: all)")
+        command.add_argument("--allow-outside", action="store_true",
+                             help="accept image paths outside the dataset folder")
         common(command, debug=True)

@@ -5,6 +5,9 @@
         the renderer never samples)
     --marching cubes (scikit-image) at sigma = threshold--> triangles,
         outward normals (the density falls across the surface)
+    --keep what the training views see: vertices on or in front of the
+        surface of some view's rendered depth map (the inside of solids and
+        what stands unseen below them go)-->
     --colour: what a camera sees looking at each vertex along its normal-->
         a ray from v + h n along -n, rendered by the run's own renderer
         (occupancy grid, compositing) on black, divided by its opacity
@@ -18,18 +21,29 @@ matter.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from tqdm import tqdm
 
 from ..errors import UsageError
-from ..models.renderer import render_rays
+from ..models.renderer import render_image, render_rays
+from ..run.step import march_step_size
 from ..stages.blocked import to_blocked
 from ..stages.sampling import box_to_unit_cube
+from .depth_maps import seen_points, z_depth
 from .region import export_box, format_box, occupied_cells, occupied_part
 
 DEFAULT_RESOLUTION = 256
+# The default surface: the density at which one march step is 10% opaque.
+# Measured on the built-in scene (5-minute model, resolution 256): the true
+# surfaces' 95th-percentile distance to the mesh was 0.35% of the diagonal
+# at densities 10 and 20, 0.48% at 30, 0.97% at 100; on lego the rendered
+# points' was 0.53% at 10, 0.61% at 20, 1.07% at 100. Lower densities mesh
+# more of the unseen space (fog below the table), higher ones open holes.
+DEFAULT_STEP_OPACITY = 0.1
+SEEN_TOLERANCE_STEPS = 4  # how far behind a view's depth a vertex still counts as seen
 LATTICE_CHUNK = 1 << 17  # lattice points per field call
 MESH_FORMATS = (".ply", ".obj")
 
@@ -134,11 +148,45 @@ def vertex_colours(renderer, vertices: np.ndarray, normals: np.ndarray, spacing:
     return np.clip(image["color"] / np.maximum(opacity, 1e-6), 0, 1)
 
 
+def seen_vertices(renderer, views, vertices: np.ndarray, tolerance: float,
+                  background, progress: bool = True) -> np.ndarray:
+    """Whether any of the views ``views`` (a clnerf.data Split) sees each
+    vertex (float [V, 3]): it lies at most ``tolerance`` behind the surface
+    that view's rendered depth map shows at its pixel. bool [V]."""
+    seen = np.zeros(len(vertices), bool)
+    for v in tqdm(range(views.num_views), unit="view", disable=not progress, leave=False,
+                  desc="seen surface"):
+        pose, intrinsics = views.poses[v], views.intrinsics[v]
+        image = render_image(renderer, pose, intrinsics, views.height, views.width, background)
+        seen |= seen_points(vertices, z_depth(image, pose), pose, intrinsics, tolerance)
+    return seen
+
+
+def keep_vertices(keep: np.ndarray, faces: np.ndarray, *per_vertex):
+    """The faces (int [F, 3]) all of whose vertices ``keep`` (bool [V])
+    keeps, renumbered, and each array of ``per_vertex`` ([V, ...]) cut to the
+    vertices those faces use."""
+    faces = faces[keep[faces].all(axis=1)]
+    used = np.unique(faces)
+    number = np.full(keep.size, -1)
+    number[used] = np.arange(used.size)
+    return (number[faces], *(a[used] for a in per_vertex))
+
+
 def export_mesh(model, outs, resolution: int = DEFAULT_RESOLUTION,
-                threshold: float | None = None, box=None, progress: bool = True) -> dict:
+                threshold: float | None = None, box=None, seen_by=None,
+                progress: bool = True) -> dict:
     """Write the mesh of the saved model ``model`` (clnerf.run.saved) to
     each path of ``outs`` (.ply: binary PLY, .obj), with vertex colours and
-    normals; returns what the command prints."""
+    normals; returns what the command prints.
+
+    ``threshold``: the surface's density (default :func:`default_threshold`);
+    ``box``: the export box (``--box``); ``seen_by``: views (a clnerf.data
+    Split, e.g. the training views) of which the mesh keeps only what they
+    see (the faces whose vertices lie on or in front of the surface of some
+    view's rendered depth map, within SEEN_TOLERANCE_STEPS march steps);
+    None keeps the whole, closed, level set.
+    """
     import trimesh
 
     threshold = default_threshold(model) if threshold is None else threshold
@@ -152,6 +200,15 @@ def export_mesh(model, outs, resolution: int = DEFAULT_RESOLUTION,
     lattice = Lattice.over(region, resolution)
     sigma = density_lattice(model.field, lattice, aabb, occupied, progress)
     vertices, faces, normals = surface(sigma, lattice, threshold)
+    level_set_triangles = int(faces.shape[0])
+    if seen_by is not None:
+        tolerance = SEEN_TOLERANCE_STEPS * march_step_size(model.bounds, model.config)
+        seen = seen_vertices(model.renderer(), seen_by, vertices, tolerance, model.background,
+                             progress)
+        faces, vertices, normals = keep_vertices(seen, faces, vertices, normals)
+        if faces.shape[0] == 0:
+            raise UsageError("no part of the surface is seen by the views: nothing to write "
+                             "(--keep-hidden writes the whole surface)")
     colours = vertex_colours(model.renderer(near=0.0), vertices, normals,
                              float(lattice.spacing.max()))
     mesh = trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False,
@@ -160,11 +217,16 @@ def export_mesh(model, outs, resolution: int = DEFAULT_RESOLUTION,
         mesh.export(out)
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
     return {"triangles": int(faces.shape[0]), "vertices": int(vertices.shape[0]),
+            "level_set_triangles": level_set_triangles,
             "bounding_box": [round(float(v), 5) for v in (*lo, *hi)],
-            "threshold": threshold, "lattice": list(lattice.shape),
-            "spacing": [round(float(h), 6) for h in lattice.spacing], "out": [str(out) for out in outs]}
+            "threshold": round(threshold, 6), "lattice": list(lattice.shape),
+            "spacing": [round(float(h), 6) for h in lattice.spacing],
+            "out": [str(out) for out in outs]}
 
 
 def default_threshold(model) -> float:
-    """The density a surface is taken at by default: see DEFAULT_OPACITY."""
-    raise NotImplementedError
+    """The density at which one march step of the run (the box diagonal /
+    1024 by default) is DEFAULT_STEP_OPACITY opaque: -ln(1 - 0.1) / step
+    (about 21 per unit for the built-in scene and lego; the occupancy grid
+    keeps cells down to 1% per step)."""
+    return -math.log1p(-DEFAULT_STEP_OPACITY) / march_step_size(model.bounds, model.config)

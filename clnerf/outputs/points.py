@@ -46,20 +46,21 @@ def view_indices(spec: str | None, n_views: int) -> np.ndarray:
     return np.unique(picked)
 
 
-def export_points(model, split, views: np.ndarray, out, box=None, max_points: int | None = None,
-                  seed: int = 0, progress: bool = True) -> dict:
-    """Write the coloured points of the views ``views`` of ``split`` (a
-    clnerf.data Split) rendered from the saved model ``model`` to ``out``
-    (binary PLY); returns what the command prints."""
+def export_points(model, views, out, box=None, max_points: int | None = None, seed: int = 0,
+                  progress: bool = True) -> dict:
+    """Write the coloured points of the views ``views`` (a clnerf.data
+    Split) rendered from the saved model ``model`` to ``out`` (binary PLY);
+    returns what the command prints."""
     import trimesh
 
     box = export_box(model.scene, box)
     renderer = model.renderer()
     positions, colours = [], []
-    for v in tqdm(views, unit="view", disable=not progress, leave=False, desc="points"):
-        image = render_image(renderer, split.poses[v], split.intrinsics[v], split.height,
-                             split.width, model.background)
-        points, rgb = view_points(image, split.poses[v], model.background)
+    for v in tqdm(range(views.num_views), unit="view", disable=not progress, leave=False,
+                  desc="points"):
+        image = render_image(renderer, views.poses[v], views.intrinsics[v], views.height,
+                             views.width, model.background)
+        points, rgb = view_points(image, views.poses[v], model.background)
         inside = ((points >= box[:3]) & (points <= box[3:])).all(axis=1)
         positions.append(points[inside])
         colours.append(rgb[inside])
@@ -74,5 +75,5 @@ def export_points(model, split, views: np.ndarray, out, box=None, max_points: in
     cloud = trimesh.PointCloud(positions, colors=np.round(colours * 255).astype(np.uint8))
     cloud.export(out)
     lo, hi = positions.min(axis=0), positions.max(axis=0)
-    return {"points": int(positions.shape[0]), "opaque_pixels": found, "views": len(views),
+    return {"points": int(positions.shape[0]), "opaque_in_box": found, "views": views.num_views,
             "bounding_box": [round(float(v), 5) for v in (*lo, *hi)], "out": str(out)}
