@@ -428,8 +428,15 @@ def test_builtin_surface_distance_is_the_distance_to_the_nearest_surface(rng):
 TRAIN_STEPS = 150  # model ngp on the built-in scene
 MESH_RESOLUTION = 128
 SEEN_VIEWS = "::4"  # every 4th training view decides what is seen (22 of 87)
-ACCURACY_P95 = COMPLETENESS_P95 = POINTS_P95 = DEPTH_MEDIAN = DEPTH_P90 = 1.0  # TODO measure
-MASK_AGREEMENT = 0.0
+# Bounds, as fractions of the box diagonal, 1.5x what 150 steps measured
+# (19.4 dB): mesh vertices to the true surfaces 0.023 (95th percentile),
+# true surfaces to the mesh 0.028, points 0.024; depth maps: silhouettes
+# agreeing on 98.1% of the pixels, depth errors 0.012 (median) and 0.063
+# (90th percentile). A 5-minute model reaches 0.0085 and 0.0033 for the mesh
+# (README). A misplaced lattice or mesh (an axis swapped or flipped, a
+# wrong scale) is off by a tenth of the diagonal or more.
+ACCURACY_P95, COMPLETENESS_P95, POINTS_P95 = 0.035, 0.042, 0.036
+MASK_AGREEMENT, DEPTH_MEDIAN, DEPTH_P90 = 0.96, 0.018, 0.095
 
 
 def run_cli(capsys, *argv) -> dict:

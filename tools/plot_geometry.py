@@ -33,7 +33,7 @@ def main(argv=None):
     parser.add_argument("png")
     parser.add_argument("--elevation", type=float, default=30.0)
     parser.add_argument("--azimuth", type=float, default=-60.0)
-    parser.add_argument("--size", type=float, default=5.0, help="figure size, inches")
+    parser.add_argument("--size", type=float, default=4.0, help="figure size, inches")
     parser.add_argument("--title", default="")
     args = parser.parse_args(argv)
     geometry = trimesh.load(args.ply, process=False)
@@ -60,7 +60,7 @@ def main(argv=None):
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2
     for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
         setter(c - half, c + half)
-    ax.set_box_aspect((1, 1, 1))
+    ax.set_box_aspect((1, 1, 1), zoom=1.6)
     ax.view_init(elev=args.elevation, azim=args.azimuth)
     ax.set_axis_off()
     if args.title:

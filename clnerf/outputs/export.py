@@ -130,7 +130,7 @@ def add_export_command(sub, common):
                                         f"box (default {DEFAULT_RESOLUTION}; N^3 at most)")
     mesh.add_argument("--threshold", type=positive_float, metavar="SIGMA",
                       help="the density (per world unit) of the surface (default: the density "
-                           "at which one march step of the run is 10%% opaque, ~21 for a box "
+                           "at which one march step of the run is 10%% opaque, ~10 for a box "
                            "of side 3)")
     mesh.add_argument("--keep-hidden", action="store_true",
                       help="keep the whole closed surface, also what no training view sees "

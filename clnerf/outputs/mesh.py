@@ -36,14 +36,20 @@ from .depth_maps import seen_points, z_depth
 from .region import export_box, format_box, occupied_cells, occupied_part
 
 DEFAULT_RESOLUTION = 256
-# The default surface: the density at which one march step is 10% opaque.
-# Measured on the built-in scene (5-minute model, resolution 256): the true
-# surfaces' 95th-percentile distance to the mesh was 0.35% of the diagonal
-# at densities 10 and 20, 0.48% at 30, 0.97% at 100; on lego the rendered
-# points' was 0.53% at 10, 0.61% at 20, 1.07% at 100. Lower densities mesh
-# more of the unseen space (fog below the table), higher ones open holes.
+# The default surface: the density at which one march step (the box
+# diagonal / 512) is 10% opaque, 10.4 per unit for a box of side 3. Measured
+# on the built-in scene (5-minute model, resolution 256, seen surface): the
+# true surfaces' 95th-percentile distance to the mesh was 0.34% of the
+# diagonal at density 10, 0.49% at 30, 1.0% at 100, the mesh's to the true
+# surfaces 0.85%, 0.73% and 0.70%; on lego (5 minutes, 200x200) the
+# rendered points' distance to the whole level set 0.53% at 10, 0.61% at 20,
+# 1.07% at 100. Lower densities mesh fog, higher ones open holes.
 DEFAULT_STEP_OPACITY = 0.1
-SEEN_TOLERANCE_STEPS = 4  # how far behind a view's depth a vertex still counts as seen
+# How far behind a view's rendered depth (in march steps, 0.02 for a box of
+# side 3) a vertex still counts as seen: measured as above, the mesh's 95th
+# percentile distance to the true surfaces was 0.85% of the diagonal at 2
+# steps, 1.13% at 4 and 1.66% at 8, the surfaces' to the mesh 0.34% for all.
+SEEN_TOLERANCE_STEPS = 2
 LATTICE_CHUNK = 1 << 17  # lattice points per field call
 MESH_FORMATS = (".ply", ".obj")
 
@@ -226,7 +232,7 @@ def export_mesh(model, outs, resolution: int = DEFAULT_RESOLUTION,
 
 def default_threshold(model) -> float:
     """The density at which one march step of the run (the box diagonal /
-    1024 by default) is DEFAULT_STEP_OPACITY opaque: -ln(1 - 0.1) / step
-    (about 21 per unit for the built-in scene and lego; the occupancy grid
-    keeps cells down to 1% per step)."""
+    march_steps_per_diagonal, 512) is DEFAULT_STEP_OPACITY opaque: -ln(1 -
+    0.1) / step, 10.4 per unit for the built-in scene and lego (the
+    occupancy grid keeps cells down to 1% per step)."""
     return -math.log1p(-DEFAULT_STEP_OPACITY) / march_step_size(model.bounds, model.config)
