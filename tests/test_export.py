@@ -176,7 +176,7 @@ def sphere_mesh(rt, tmp_path_factory):
 
 
 def test_mesh_vertices_lie_on_the_level_set(sphere_mesh):
-    result, outs, part = sphere_mesh
+    result, outs, part, _ = sphere_mesh
     mesh = trimesh.load(outs[0], process=False)
     size = part[3:] - part[:3]
     h = result["spacing"][size.argmax()]

@@ -1,1 +1,2 @@
-"""What a trained field gives back: views along camera paths (and, as they come, exports and a viewer)."""
+"""What a trained field gives back: views along camera paths, depth maps,
+meshes and point clouds (and, as it comes, a viewer)."""

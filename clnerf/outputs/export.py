@@ -17,7 +17,8 @@ LIBRARIES = {"skimage": "scikit-image", "trimesh": "trimesh", "scipy": "scipy"}
 
 def require_libraries():
     """ClnerfError naming the export extra when a library it needs is missing."""
-    missing = [name for module, name in LIBRARIES.items() if importlib.util.find_spec(module) is None]
+    missing = [name for module, name in LIBRARIES.items()
+               if importlib.util.find_spec(module) is None]
     if missing:
         raise ClnerfError(f"clnerf export needs {', '.join(missing)}: "
                           "pip install 'clnerf[export]'")
