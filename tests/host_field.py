@@ -8,15 +8,22 @@ from clnerf.stages.blocked import from_blocked
 
 class HostField:
     """A field given by numpy functions of positions x [n, 3] in [-1, 1]^3:
-    sigma(x) [n] and rgb(x) [n, 3] (through host copies; for tests)."""
+    sigma(x) [n] and rgb(x) [n, 3], or rgb(x, d) of the unit directions d
+    [n, 3] too with ``view_dependent`` (through host copies; for tests)."""
 
-    def __init__(self, rt, dtype, sigma, rgb=None):
+    def __init__(self, rt, dtype, sigma, rgb=None, view_dependent: bool = False):
         self.rt, self.dtype, self.sigma, self.rgb = rt, dtype, sigma, rgb
+        self.view_dependent = view_dependent
         self.evaluated = 0  # samples evaluated in all
 
     def forward(self, positions, directions, n):
         x = from_blocked(positions.get(), n).astype(np.float64)
         self.evaluated += n
-        rgb = np.zeros((n, 3)) if self.rgb is None else self.rgb(x)
+        if self.rgb is None:
+            rgb = np.zeros((n, 3))
+        elif self.view_dependent:
+            rgb = self.rgb(x, from_blocked(directions.get(), n).astype(np.float64))
+        else:
+            rgb = self.rgb(x)
         return (self.rt.to_device(self.sigma(x).astype(self.dtype)),
                 self.rt.to_device(rgb.astype(self.dtype)))

@@ -63,12 +63,17 @@ def level_radius(threshold):
     return RADIUS + WIDTH * math.log(PEAK / threshold - 1)
 
 
-def sphere_colour(world):
-    """A colour that varies over the sphere but not along its radii: red
-    fixed, green with the direction's z, blue with its x."""
+def sphere_colour(world, directions=None):
+    """A colour that varies over the sphere but not along its radii: green
+    with the direction's z, blue with its x; red 0.8 seen along
+    ``directions`` from outside (d . radial < 0; None: so seen), 0.2 from
+    inside."""
     offset = world - CENTRE
     u = offset / np.linalg.norm(offset, axis=1, keepdims=True)
-    return np.stack([np.full(len(world), 0.8), 0.5 + 0.4 * u[:, 2], 0.5 + 0.4 * u[:, 0]], axis=1)
+    red = np.full(len(world), 0.8)
+    if directions is not None:
+        red = np.where(np.sum(directions * u, axis=1) < 0, 0.8, 0.2)
+    return np.stack([red, 0.5 + 0.4 * u[:, 2], 0.5 + 0.4 * u[:, 0]], axis=1)
 
 
 def to_world(x):
@@ -80,7 +85,7 @@ def sphere_model(rt, grid=None) -> SavedModel:
     """A SavedModel whose field is the analytic sphere (float32), rendered
     with 512 stratified samples per ray (no grid) or through ``grid``."""
     field = HostField(rt, np.float32, lambda x: sphere_density(to_world(x)),
-                      lambda x: sphere_colour(to_world(x)))
+                      lambda x, d: sphere_colour(to_world(x), d), view_dependent=True)
     config = TrainConfig(n_samples=512)
     run = {"scene": {"aabb": list(BOX), "background": [1.0, 1.0, 1.0]}}
     return SavedModel("sphere", run, config, field, grid, SceneBounds(BOX, 0.5, 8.0))
@@ -340,9 +345,17 @@ def test_points_of_a_view_lie_on_the_surface_in_its_colours(sphere_view):
     radius = np.linalg.norm(points - CENTRE, axis=1)
     # measured 0.637 .. 0.684: from r_half = 0.633 to where grazing rays stop
     assert radius.min() > half_opaque_radius() and radius.max() < RADIUS + 5 * WIDTH
-    # the colour is constant along the sphere's radii; a ray crosses a
+    # green and blue are constant along the sphere's radii; a ray crosses a
     # little of the angle in the ramp (measured: 0.005)
-    assert np.abs(colours - sphere_colour(points)).max() < 0.02
+    directions = image["directions"][np.isfinite(ray_distance(image))]
+    expected = sphere_colour(points, directions)
+    assert np.abs(colours - expected)[:, 1:].max() < 0.02
+    # red is 0.8 seen from outside: a grazing ray also sees the ramp's far
+    # side, which looks red 0.2 (measured: up to 0.23 off); facing rays do not
+    radial = (points - CENTRE) / radius[:, None]
+    facing = np.sum(directions * radial, axis=1) < -0.5
+    assert facing.mean() > 0.5
+    assert np.abs(colours - expected)[facing, 0].max() < 0.02
 
 
 def test_depth_and_opacity_images():

@@ -60,7 +60,7 @@ def main(argv=None):
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2
     for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
         setter(c - half, c + half)
-    ax.set_box_aspect((1, 1, 1), zoom=1.6)
+    ax.set_box_aspect((1, 1, 1), zoom=1.35)
     ax.view_init(elev=args.elevation, azim=args.azimuth)
     ax.set_axis_off()
     if args.title:
