@@ -21,6 +21,7 @@ from clnerf.data import load_dataset
 from clnerf.models.renderer import Renderer, SceneBounds
 from clnerf.oracle import reference as ref
 from clnerf.run.step import TrainConfig, Trainer
+from clnerf.stages.blocked import from_blocked
 from clnerf.stages.occupancy import OCCUPANCY_BLOCK, OccupancyGrid
 from clnerf.stages.rays import Rays
 from clnerf.stages.sampling import FAR_STEPS_PER_CELL, PackedSamples, Sampler
