@@ -104,4 +104,4 @@ def test_a_run_keeps_its_lens_and_eval_and_render_use_it(tmp_path, rng, capsys):
     assert final["kind"] == "eval" and evaluated["psnr"] == pytest.approx(final["psnr"], abs=1e-4)
     assert main(["render", str(run), "--poses", str(folder / "transforms.json"), "--out",
                  str(tmp_path / "frames"), "--quiet"]) == 0
-    assert len(list((tmp_path / "frames").glob("*.png"))) == 9
+    assert len(list((tmp_path / "frames").glob("[0-9][0-9][0-9][0-9].png"))) == 9
