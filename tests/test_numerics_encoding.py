@@ -200,9 +200,8 @@ def test_native_sin_would_fail_the_large_positions(rt, rng):
 
     native = mutated_source(
         "encoding_frequency.cl",
-        "        const real16 sine = sincos(value * (real)(1 << k), &cosine);\n        const int j",
-        "        const real16 sine = native_sin(value * (real)(1 << k));\n"
-        "        cosine = native_cos(value * (real)(1 << k));\n        const int j")
+        "    return sincos(v, cosine);\n",
+        "    *cosine = native_cos(v);\n    return native_sin(v);\n")
     stage = FrequencyEncoding(rt, "float", n_freqs=16, include_input=False, source=native)
     x = (rng.uniform(-1, 1, (256, 1)) * 1e6).astype(np.float32)
     y = encode(rt, stage, x)

@@ -39,6 +39,7 @@ class TrainingPlan:
     """What every backend trains, and for how long."""
 
     seconds: float  # training wall time per model and backend
+    min_steps: int  # steps every backend takes, however long they take (a slow machine)
     first_eval_s: float  # training seconds of the first evaluation after 0 s
     eval_views: int | None  # held-out views rendered per evaluation (None: all)
     train_overrides: dict  # TrainConfig fields set for every model (over its own settings)
@@ -87,21 +88,28 @@ def held_out_psnr(backend, test, eval_views: int | None) -> float:
 
 
 def train_curve(backend, test, plan: TrainingPlan) -> tuple[list[dict], float]:
-    """Train for plan.seconds; returns the PSNR curve and the training seconds."""
+    """Train for plan.seconds and at least plan.min_steps steps; returns the
+    PSNR curve and the training seconds. The curve has a point at 0 s, after
+    the first step, on the geometric schedule and at the end: at least three
+    points whenever min_steps >= 2, however slow the machine."""
     seconds, next_eval = 0.0, plan.first_eval_s
 
     def point():
         return {"seconds": seconds, "step": backend.steps,
                 "psnr": held_out_psnr(backend, test, plan.eval_views)}
 
+    def done():
+        return seconds >= plan.seconds and backend.steps >= plan.min_steps
+
     curve = [point()]
-    while seconds < plan.seconds:
+    while not done():
         start = time.perf_counter()
         backend.step()
         seconds += time.perf_counter() - start
-        if seconds >= next_eval or seconds >= plan.seconds:
+        if backend.steps == 1 or seconds >= next_eval or done():
             curve.append(point())
-            next_eval *= EVAL_GROWTH
+            while next_eval <= seconds:
+                next_eval *= EVAL_GROWTH
     return curve, seconds
 
 

@@ -66,7 +66,7 @@ def quick_config() -> BenchConfig:
         ceiling_target_s=0.02, ceiling_repeats=7, copy_mib=(4, 16, 128), matmul_n=1024,
         wp_rays=128, wp_samples=(4, 8, 16, 32, 64, 128, 256), wp_slab_stiffness=(1, 100, 1e4),
         wp_step_stiffness=(10,), wp_dtypes=("float32",),
-        training=TrainingPlan(seconds=6.0, first_eval_s=1.5, eval_views=2,
+        training=TrainingPlan(seconds=6.0, min_steps=20, first_eval_s=1.5, eval_views=2,
                               train_overrides={},
                               # smaller models: both backends take tens of steps in 6 s
                               model_overrides={"tiny": {"width": 64, "depth": 2},
@@ -86,7 +86,7 @@ def full_config() -> BenchConfig:
         wp_rays=1024, wp_samples=(4, 8, 16, 32, 64, 128, 256, 512, 1024),
         wp_slab_stiffness=(1, 10, 100, 1e3, 1e4), wp_step_stiffness=(10, 1000),
         wp_dtypes=("float32", "float64"),
-        training=TrainingPlan(seconds=180.0, first_eval_s=5.0, eval_views=4,
+        training=TrainingPlan(seconds=180.0, min_steps=20, first_eval_s=5.0, eval_views=4,
                               train_overrides={}, model_overrides={}),
         data=None, downscale=1)
 
