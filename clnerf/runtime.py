@@ -189,6 +189,13 @@ def implementation_of(device) -> str | None:
     return None
 
 
+def type_names(device) -> str:
+    """The device's type flags, e.g. 'CPU' or 'CPU | GPU | ACCELERATOR'
+    (pyopencl's to_string also names ALL and internal bits)."""
+    return " | ".join(name for name in ("CPU", "GPU", "ACCELERATOR", "CUSTOM")
+                      if device.type & getattr(cl.device_type, name))
+
+
 def is_simulator(device) -> bool:
     name = implementation_of(device)
     return name is not None and IMPLEMENTATIONS[name][2]
@@ -246,7 +253,7 @@ def select_device(spec: str | None = None):
                           f"({install})")
     matches = ([d for d in devices if key in d.platform.name.lower()]
                or [d for d in devices if key in d.name.lower()]
-               or [d for d in devices if key in cl.device_type.to_string(d.type).lower()])
+               or [d for d in devices if key in type_names(d).lower()])
     if matches:
         return matches[0]
     names = ", ".join(d.name for d in devices)
@@ -446,7 +453,7 @@ class Runtime:
             "vendor": d.vendor.strip(),
             "driver_version": d.driver_version,
             "opencl_version": d.version,
-            "type": cl.device_type.to_string(d.type),
+            "type": type_names(d),
             "compute_units": d.max_compute_units,
             "preferred_vector_width_float": d.preferred_vector_width_float,
             "preferred_vector_width_double": d.preferred_vector_width_double,

@@ -174,8 +174,11 @@ typedef int real_bits;
 #endif
 INLINE void add_to_table(__global real* element, real value)
 {
+    /* Every access to the element is atomic (a plain first read races with
+     * another work-item's exchange): the first exchange guesses 0, the bits
+     * of a cleared gradient, and otherwise returns the element's value. */
     volatile __global real_bits* bits = (volatile __global real_bits*)element;
-    real_bits seen = *bits, expected;
+    real_bits seen = 0, expected;
     do {
         expected = seen;
         seen = compare_exchange(bits, expected, as_real_bits(as_real(expected) + value));

@@ -20,11 +20,16 @@ favour:
 - ``clear`` (zeroing a buffer) writes zeros from the host: that check does
   not count ``clEnqueueFillBuffer`` as initialising memory, so every read
   of a cleared buffer would be reported;
-- the buffers of every launch are held until the queue is finished: the
-  host may release a buffer that a queued kernel still uses (OpenCL deletes
-  it once those commands are done; clnerf drops temporaries that way), but
-  Oclgrind 21.10 hands the memory to the next allocation at once, so the
-  kernel, run later, reads someone else's (uninitialised) bytes;
+- every buffer it allocates or launches a kernel with is held until the
+  runtime is dropped: the host may release a buffer that a queued kernel
+  still uses (OpenCL deletes it once those commands are done; clnerf drops
+  temporaries that way), but Oclgrind 21.10 hands the memory to the next
+  allocation at once, so the kernel, run later, reads someone else's
+  (uninitialised) bytes; and a buffer made where a released one was, even
+  after the queue is finished, reads as uninitialised in parts that kernels
+  have written (the benchmark's renders, which allocate their sample buffers
+  anew for each sample count: 80 reports after a release, none with the
+  released buffers held, the same values read back either way);
 - programs are built with ``-DSIN_AND_COS_APART``: its uninitialised-value
   check stops a kernel at a ``sincos`` call whose out pointer is private
   ("Work item needed to access private memory!": the check stores the
@@ -82,17 +87,23 @@ class GrindRuntime(ProfiledRuntime):
                 else:
                     os.environ[key] = value
         self.launched: set[str] = set()
-        self._in_flight: list = []  # buffers of the launches since the last finish
+        self._held: list = []  # every buffer allocated or launched with (see the module doc)
         self._read = 0
 
     def launch(self, kernel, global_size, local_size, *args, **kwargs):
         self.launched.add(kernel.function_name)
-        self._in_flight += [a for a in args if hasattr(a, "base_data")]
+        self._held += [a for a in args if hasattr(a, "base_data")]
         return super().launch(kernel, global_size, local_size, *args, **kwargs)
 
-    def finish(self):
-        super().finish()
-        self._in_flight = []
+    def empty(self, shape, dtype):
+        array = super().empty(shape, dtype)
+        self._held.append(array)
+        return array
+
+    def to_device(self, array):
+        device_array = super().to_device(array)
+        self._held.append(device_array)
+        return device_array
 
     def clear(self, array):
         if array.size:
