@@ -28,9 +28,10 @@ exit status:
 RUN_FILES = ("checkpoint.npz", "metrics.jsonl", "psnr_vs_time.png", "config.json")
 RUN_SETTINGS = {  # train options that a run keeps for good (by dest), with their flags
     "model": "--model", "batch_rays": "--batch-rays", "n_samples": "--samples", "lr": "--lr",
-    "seed": "--seed", "scene": "--scene", "downscale": "--downscale",
+    "seed": "--seed", "scene": "--scene", "appearance": "--appearance", "downscale": "--downscale",
     "background": "--background"}
-CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed", "scene")  # those TrainConfig overrides
+# those TrainConfig overrides
+CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed", "scene", "appearance")
 NEW_RUN_DEFAULTS = {"model": "ngp", "downscale": 1, "background": (1.0, 1.0, 1.0)}
 RUNS_FOLDER = "runs"  # where a run without --out goes: runs/<data name>[-k]
 VIDEO_WRITERS = {".gif": (), ".mp4": ("av", "imageio_ffmpeg")}  # suffix: modules, any of
@@ -121,7 +122,7 @@ def cmd_train(args) -> int:
     from .run.loop import Run, RunOptions, scene_bounds
     from .run.record import train_config_from
     from .run.saved import read_run_checkpoint
-    from .run.step import TrainConfig
+    from .run.step import TrainConfig, resolved_appearance
     from .runtime import Runtime
 
     given = {dest: getattr(args, dest) for dest in RUN_SETTINGS if getattr(args, dest) is not None}
@@ -152,9 +153,11 @@ def cmd_train(args) -> int:
                            splits=("train",) if args.print_config else SPLITS,
                            allow_outside=args.allow_outside, seed=config.seed,
                            progress=not args.quiet)
+    chosen_appearance = config.appearance
     if resume is None:
         config = with_data_defaults(config, overrides, dataset.train,
                                     scene_bounds(dataset, config))
+        config = resolved_appearance(config, dataset)
     if args.print_config:
         print(json.dumps(printed_config(config, settings, data_path), indent=2))
         return 0
@@ -175,6 +178,7 @@ def cmd_train(args) -> int:
     log(f"clnerf: model {config.model} on {rt.device.name.strip()}, writing {out}")
     run = Run(rt, dataset, config, out, data_info, resume)
     log(f"clnerf: scene {scene_description(run.bounds, config.scene)}")
+    log(f"clnerf: appearance {appearance_description(config.appearance, chosen_appearance)}")
     if config.grid_resolution:
         model = run.trainer.model_config
         log(f"clnerf: resolution: finest hash level {getattr(model, 'max_resolution', '-')}, "
@@ -243,6 +247,15 @@ def scene_description(bounds, chosen: str) -> str:
     why = "from the data" if chosen == "auto" else "--scene " + chosen
     other = "bounded" if bounds.contraction else "unbounded"
     return f"{how} ({why}; --scene {other} to change)"
+
+
+def appearance_description(appearance: str, chosen: str) -> str:
+    """One line on whether the run has per-image colour transforms, and why."""
+    how = ("on: a colour transform per training image, their mean for held-out views"
+           if appearance == "on" else "off: one colour for every image")
+    why = "from the data: photographs" if chosen == "auto" and appearance == "on" else (
+        "from the data: renders" if chosen == "auto" else f"--appearance {chosen}")
+    return f"{how} ({why}; --appearance {'off' if appearance == 'on' else 'on'} to change)"
 
 
 def fresh_run_folder(base: Path) -> Path:
@@ -405,6 +418,11 @@ def build_parser() -> argparse.ArgumentParser:
                        help="bounded: the scene lies in its box; unbounded: a real capture whose "
                             "background goes on beyond it (contracted); default auto: from the "
                             "data")
+    train.add_argument("--appearance", choices=["auto", "on", "off"],
+                       help="on: an affine colour transform per training image (exposure and "
+                            "white balance that drift between photos), the mean one for "
+                            "held-out views; default auto: on for photographs (LLFF, COLMAP, "
+                            "photos without alpha), off for renders")
     train.add_argument("--config", metavar="FILE.json",
                        help="set any training or model setting from a JSON file (keys "
                             "train_config, model_config, data; a run folder's config.json "

@@ -363,6 +363,10 @@ CHECKPOINT_CASES = {
                                  ["run.samples_per_ray", "a number >= 0"]),
     "a grid the model lacks": (lambda arrays: arrays.update(GRID_ARRAYS),
                                ["holds an occupancy grid but its model has none"]),
+    "transforms the run lacks": (replace("appearance/transforms", np.zeros((87, 12), np.float32)),
+                                 ["appearance is 'off' but the checkpoint holds colour transforms"]),
+    "unknown appearance": (run_edit(set_in("train_config", "appearance", "sometimes")),
+                           ["run.train_config.appearance", "one of", "'on'"]),
     "no scene": (run_edit(lambda run: run.pop("scene")), ["run.scene", "expected an object"]),
     "scene without a camera": (run_edit(lambda run: run["scene"].pop("camera")),
                                ["run.scene", "missing field 'camera'"]),
@@ -397,6 +401,45 @@ def test_a_run_record_from_before_lens_support_reads_as_a_pinhole(trained, tmp_p
     path = rewritten(trained, tmp_path, run_edit(
         lambda run: [run["scene"]["camera"].pop(key) for key in ("lens", "distortion")]))
     assert main(["eval", str(path), "--quiet", "--views", "6"]) == 0
+
+
+@pytest.fixture(scope="module")
+def trained_with_appearance(tmp_path_factory) -> Path:
+    """checkpoint.npz of a two-step run with colour transforms (87 training images)."""
+    out = tmp_path_factory.mktemp("trained_appearance")
+    assert main(["train", "--out", str(out), "--steps", "2", "--appearance", "on", *FAST]) == 0
+    return out / "checkpoint.npz"
+
+
+APPEARANCE_CASES = {
+    "no transforms": (remove("appearance/transforms"),
+                      ["appearance is 'on' but the checkpoint holds no colour transforms"]),
+    "transforms of another shape": (replace("appearance/transforms", np.zeros((87, 9))),
+                                    ["'appearance/transforms' is float64 [87, 9]", "[N, 12]"]),
+    "transforms of strings": (replace("appearance/transforms", np.array([["a"] * 12])),
+                              ["'appearance/transforms'", "floating-point"]),
+    "non-finite transforms": (lambda arrays: arrays["appearance/transforms"].fill(np.inf),
+                              ["'appearance/transforms' holds non-finite values"]),
+    "a record from before appearance": (
+        run_edit(lambda run: run["train_config"].pop("appearance")),
+        ["appearance is 'off' but the checkpoint holds colour transforms"]),
+}
+
+
+@pytest.mark.parametrize("change, fragments", APPEARANCE_CASES.values(),
+                         ids=APPEARANCE_CASES.keys())
+def test_bad_colour_transforms_are_a_data_error(trained_with_appearance, tmp_path, capsys,
+                                                change, fragments):
+    path = rewritten(trained_with_appearance, tmp_path, change)
+    fails(capsys, ["eval", path, "--quiet"], 2, "clnerf: error:", str(path), *fragments)
+
+
+def test_resume_with_transforms_for_other_images_is_a_data_error(trained_with_appearance,
+                                                                  tmp_path, capsys):
+    path = rewritten(trained_with_appearance, tmp_path,
+                     replace("appearance/transforms", np.zeros((5, 12), np.float32)))
+    fails(capsys, ["train", "--resume", tmp_path, "--steps", "3", "--quiet"], 2, str(path),
+          "'appearance/transforms' has shape (5, 12)", "87 training images")
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,8 @@ A run of model ngp (with its occupancy grid) on the built-in scene written
 out as a Blender folder: ``clnerf eval`` of the run folder reproduces the
 run's final held-out PSNR, ``clnerf render`` of the test poses gives the
 pixels of the run's own renders, and a run stopped and resumed ends with the
-same arrays, bit for bit, as the same run uninterrupted. ``clnerf eval`` reads
+same arrays, bit for bit, as the same run uninterrupted (with per-image
+appearance too, whose run ``clnerf eval`` reproduces as well). ``clnerf eval`` reads
 only the split it scores, at whatever resolution the data is stored, and
 checkpoints follow the wall clock.
 """
@@ -145,12 +146,15 @@ def checkpoint_arrays(run: Path) -> dict:
     arrays.update({f"adam_{key}/{k}": a for key in ("m", "v")
                    for k, a in enumerate(checkpoint["adam"][key])})
     arrays.update({f"grid/{key}": np.asarray(a) for key, a in checkpoint["grid"].items()})
+    if checkpoint["transforms"] is not None:
+        arrays["appearance/transforms"] = checkpoint["transforms"]
     return arrays
 
 
-def test_a_resumed_run_continues_exactly(blender_scene, tmp_path, capsys):
+@pytest.mark.parametrize("appearance", ["off", "on"])
+def test_a_resumed_run_continues_exactly(blender_scene, tmp_path, capsys, appearance):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    common = [str(blender_scene), *NGP]
+    common = [str(blender_scene), *NGP, "--appearance", appearance]
     assert main(["train", *common, "--out", str(straight), "--steps", str(STEPS)]) == 0
     assert main(["train", *common, "--out", str(resumed), "--steps", "23"]) == 0
     assert main(["train", "--resume", str(resumed), "--steps", str(STEPS), "--quiet"]) == 0
@@ -163,6 +167,12 @@ def test_a_resumed_run_continues_exactly(blender_scene, tmp_path, capsys):
     for key in ("step", "batch_rays", "samples_per_ray"):
         assert run_a[key] == run_b[key], key
     assert final_eval(straight)["views"] == final_eval(resumed)["views"]
+    assert ("appearance/transforms" in a) == (appearance == "on")
+    if appearance == "on":  # trained away from the identity, and evaluated with their mean
+        assert np.abs(a["appearance/transforms"]).max() > 1e-3
+        result, _ = evaluated(capsys, straight, "--quiet")
+        assert result["psnr"] == pytest.approx(final_eval(straight)["psnr"], abs=1e-4)
+        assert result["views"] == final_eval(straight)["views"]
 
 
 # ------------------------------------------------------- the wall clock

@@ -97,6 +97,11 @@ class Dataset:
     # Whether the scene goes on beyond the box (a real capture's background):
     # the box is then its foreground, and training contracts what lies beyond.
     unbounded: bool = False
+    # Whether the views are photographs (LLFF, COLMAP, instant-ngp / nerfstudio
+    # photos without alpha), whose exposure and white balance may drift from
+    # shot to shot, rather than renders (Blender, tiny-NeRF, the built-in
+    # scene): it turns per-image appearance on by default (clnerf.stages.appearance).
+    photographs: bool = False
     # float32 [P, 3]: world positions of the scene points structure from motion
     # found (a COLMAP model's points3D), where the data has them; else None
     points: np.ndarray | None = None

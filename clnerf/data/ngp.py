@@ -49,16 +49,18 @@ def load_ngp(
     loaded = load_splits(hold_out(every_frame, str(path)), splits, scale, background, name,
                          progress)
     poses, intrinsics, (height, width) = camera_arrays(every_frame)
+    decoded = next(split for split in loaded.values() if split is not None)
+    photographs = decoded.alpha is None  # photos of a whole scene, not of a masked object
     if any(field in document for field in NGP_FIELDS):
         aabb_min, aabb_max, unbounded = ngp_box(path, document)
     else:
         aabb_min, aabb_max = box_from_cameras(poses, intrinsics, width, height, str(path))
-        decoded = next(split for split in loaded.values() if split is not None)
-        unbounded = decoded.alpha is None  # photos of a whole scene, not of a masked object
+        unbounded = photographs
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
     return Dataset(
         name=name,
         source=str(path),
+        photographs=photographs,
         **loaded,
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,

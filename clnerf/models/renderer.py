@@ -4,6 +4,7 @@
         --stratified samples, or marching through an occupancy grid-->
         packed intervals --midpoints--> positions
         --field--> (sigma, rgb) --composite--> (color, opacity, depth)
+        [--the held-out colour transform (a run with appearance)--> color]
 
 Every stage runs on the device. Without a grid, nothing is read back: the
 network runs over the sampler's whole capacity (R * n_samples slots), slots
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..data.lens import PINHOLE
+from ..stages.appearance import Appearance, held_out_transform
 from ..stages.blocked import BLOCK, n_blocks
 from ..stages.composite import Composite
 from ..stages.rays import Rays
@@ -62,6 +64,11 @@ class Renderer:
     termination (see :mod:`clnerf.stages.composite` for its error bound); None
     composites every sample.
 
+    :meth:`set_held_out_transform` makes a view renderer apply the mean
+    colour transform of a run's training images to every ray's colour after
+    compositing (forward only: training applies each image's own transform
+    itself, :class:`clnerf.run.step.Trainer`).
+
     Buffers are sized on the first batch and reused while the batch size
     stays the same (a training loop allocates nothing per step).
     """
@@ -80,7 +87,20 @@ class Renderer:
         self.dtype = self.composite.dtype
         self.n_evaluated = 0  # samples the field ran over in the last forward
         self.samples_rendered = 0  # ... and in all forwards so far
+        self._held_out = None  # real [1, 12], the held-out colour transform, or None
         self._n_rays = -1
+
+    def set_held_out_transform(self, transforms):
+        """Render with the mean of the colour transforms of the training
+        images, ``transforms`` (real [N, 12], host:
+        :func:`clnerf.stages.appearance.held_out_transform`)."""
+        mean = held_out_transform(np.asarray(transforms, self.dtype))
+        if self._held_out is None:
+            self.appearance = Appearance(self.rt, self.dtype)
+            self._held_out = self.rt.to_device(mean)
+            self._n_rays = -1  # the next forward allocates the transform's buffers
+        else:
+            self._held_out.set(mean)
 
     def _ray_buffers(self, n_rays: int):
         """Per-ray buffers, and sample buffers of n_samples slots per ray."""
@@ -90,6 +110,11 @@ class Renderer:
                          empty(n_rays, self.dtype))
         # unused output gradients: real [R]
         self._no_grad = self.rt.zeros(n_rays, self.dtype)
+        if self._held_out is not None:
+            # the held-out transform's row for every ray: int32 [R] zeros;
+            # the transformed colours: real [R, 3]
+            self._held_out_rows = self.rt.zeros(n_rays, np.int32)
+            self._shown = empty((n_rays, 3), self.dtype)
         self._n_rays = n_rays
         self._sample_buffers(n_rays * self.n_samples)
 
@@ -116,7 +141,8 @@ class Renderer:
                 from t_near with a grid.
         Returns:
             (color real [R, 3], opacity real [R], depth real [R]), owned by
-            the renderer (overwritten by the next forward).
+            the renderer (overwritten by the next forward); the colour with
+            the held-out transform applied, when the renderer has one.
         """
         n_rays = origins.shape[0]
         if n_rays != self._n_rays:
@@ -139,7 +165,11 @@ class Renderer:
         self.samples_rendered += n
         self._saved = (sigma, rgb, samples.t_starts, samples.t_ends, samples.packed_info,
                        background)
-        return self.composite.forward(*self._saved, out=self._outputs)
+        color, opacity, depth = self.composite.forward(*self._saved, out=self._outputs)
+        if self._held_out is not None:
+            color = self.appearance.forward(self._held_out, color, self._held_out_rows,
+                                            out=self._shown)
+        return color, opacity, depth
 
     def _march(self, origins, directions, t_near, t_far, seed, step, jitter):
         """Marched samples of the batch and the number of slots the network

@@ -226,6 +226,18 @@ def huber_loss(pred, target, delta):
     return torch.where(d.abs() < delta, 0.5 * d**2, delta * (d.abs() - 0.5 * delta)).mean()
 
 
+# -- per-image appearance (kernels/appearance.cl) -----------------------------
+
+
+def appearance(color, transforms, image_index):
+    """Per-image affine colour transforms: ray r of image i = image_index[r]
+    gets ``(I + D_i) color[r] + b_i``, with transforms [N, 12] rows (D_i
+    row-major, b_i); color [R, 3] -> [R, 3]."""
+    rows = transforms[image_index.long()]
+    a = torch.eye(3, dtype=color.dtype) + rows[:, :9].reshape(-1, 3, 3)
+    return (a @ color[:, :, None])[:, :, 0] + rows[:, 9:]
+
+
 # -- field head activations (kernels/field_head.cl) ----------------------------
 
 

@@ -8,11 +8,14 @@ Layout (all plain arrays, loaded with ``allow_pickle=False``)::
     run           str    JSON: train config, model config, scene, progress
                          (step, adapted rays per step, ...: clnerf.run.record)
     param/NNN     real   the field's parameters, in ``field.parameters()`` order
-    adam_m/NNN, adam_v/NNN   Adam's moments, same order
+    adam_m/NNN, adam_v/NNN   Adam's moments, same order (with appearance on,
+                         one more: the colour transforms' moments, last)
     adam_step     int
     grid/density  real [G^3]              the occupancy grid (models with one):
     grid/bitfield uint32 [ceil(G^3/32)]   its densities, occupied cells and
     grid/updates  int                     the number of updates so far
+    appearance/transforms  real [N, 12]   the training images' colour
+                         transforms (runs with appearance on; clnerf.stages.appearance)
 
 The random draws of a step (pixels, sample jitter, grid cells) are keyed by
 (seed, step), so the step is the whole RNG position: a resumed run draws
@@ -47,6 +50,7 @@ FORMAT = "clnerf-checkpoint"
 CHECKPOINT_VERSION = 2  # 1: no occupancy grid, no adapted batch size
 NUMBERED = ("param", "adam_m", "adam_v")  # prefixes of the per-parameter arrays
 GRID = "grid/"  # prefix of the occupancy grid's arrays
+TRANSFORMS = "appearance/transforms"  # the per-image colour transforms
 READ_ERRORS = (OSError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
@@ -71,7 +75,8 @@ def atomic_file(path):
     _fsync_folder(path.parent)
 
 
-def save_checkpoint(path, run: dict, params: list, adam_state: dict, grid_state: dict | None = None):
+def save_checkpoint(path, run: dict, params: list, adam_state: dict, grid_state: dict | None = None,
+                    transforms: np.ndarray | None = None):
     """Write a checkpoint atomically.
 
     Args:
@@ -80,6 +85,7 @@ def save_checkpoint(path, run: dict, params: list, adam_state: dict, grid_state:
         params: host arrays of the parameters.
         adam_state: ``Adam.state_dict()``.
         grid_state: ``OccupancyGrid.state()``, or None for a model without a grid.
+        transforms: the colour transforms, real [N, 12], or None (appearance off).
     """
     arrays = {"format": np.array(FORMAT), "version": np.array(CHECKPOINT_VERSION),
               "run": np.array(json.dumps(run)), "adam_step": np.array(adam_state["step"])}
@@ -88,6 +94,8 @@ def save_checkpoint(path, run: dict, params: list, adam_state: dict, grid_state:
             arrays[f"{prefix}/{k:03d}"] = a
     if grid_state is not None:
         arrays.update({GRID + key: np.asarray(value) for key, value in grid_state.items()})
+    if transforms is not None:
+        arrays[TRANSFORMS] = transforms
     with atomic_file(path) as f:
         np.savez(f, **arrays)
 
@@ -108,7 +116,8 @@ def load_checkpoint(path) -> dict:
     ``checkpoint.npz``).
 
     Returns ``{"run": dict, "params": [ndarray], "adam": {"step", "m", "v"},
-    "grid": {"density", "bitfield", "updates"} or None}``.
+    "grid": {"density", "bitfield", "updates"} or None, "transforms":
+    ndarray [N, 12] or None}``.
 
     Raises:
         DataError: missing, not a clnerf checkpoint, another version, corrupt,
@@ -136,7 +145,8 @@ def load_checkpoint(path) -> dict:
         raise DataError(f"{path}: field 'adam_step' is missing or not an integer >= 0")
     params, m, v = (_numbered(arrays, prefix, path) for prefix in NUMBERED)
     return {"run": _run_record(arrays, path), "params": params,
-            "adam": {"step": adam_step, "m": m, "v": v}, "grid": _grid(arrays, path)}
+            "adam": {"step": adam_step, "m": m, "v": v}, "grid": _grid(arrays, path),
+            "transforms": _transforms(arrays, path)}
 
 
 def _read_arrays(path: Path) -> dict:
@@ -200,6 +210,21 @@ def _grid(arrays: dict, path: Path) -> dict | None:
     return grid
 
 
+def _transforms(arrays: dict, path: Path) -> np.ndarray | None:
+    """The colour transforms, None when the checkpoint has none; DataError
+    for anything but finite floating-point numbers of shape [N, 12]."""
+    transforms = arrays.get(TRANSFORMS)
+    if transforms is None:
+        return None
+    if transforms.dtype.kind != "f" or transforms.ndim != 2 or transforms.shape[1] != 12 \
+            or transforms.shape[0] < 1:
+        raise DataError(f"{path}: array '{TRANSFORMS}' is {transforms.dtype} "
+                        f"{list(transforms.shape)}, expected floating-point numbers [N, 12]")
+    if not np.isfinite(transforms).all():
+        raise DataError(f"{path}: array '{TRANSFORMS}' holds non-finite values")
+    return transforms
+
+
 def restore_parameters(field, arrays: list, source):
     """Copy host arrays into the field's parameter buffers, checking shapes."""
     params = [p for p, _ in field.parameters()]
@@ -211,6 +236,22 @@ def restore_parameters(field, arrays: list, source):
             raise DataError(f"{source}: param/{k:03d} has shape {tuple(array.shape)}, "
                             f"the model expects {tuple(param.shape)}")
         param.set(np.ascontiguousarray(array, dtype=param.dtype))
+
+
+def restore_appearance(transforms, array: np.ndarray | None, source):
+    """Load a checkpoint's colour transforms ``array`` into the device
+    buffer ``transforms`` (real [N, 12], None with appearance off),
+    checking that the two agree."""
+    if (transforms is None) != (array is None):
+        has, lacks = ("colour transforms", "none") if array is not None else ("none", "them")
+        raise DataError(f"{source}: the checkpoint holds {has} (appearance) but its run has "
+                        f"{lacks}")
+    if transforms is None:
+        return
+    if tuple(array.shape) != tuple(transforms.shape):
+        raise DataError(f"{source}: array '{TRANSFORMS}' has shape {tuple(array.shape)}, the run "
+                        f"has {transforms.shape[0]} training images")
+    transforms.set(np.ascontiguousarray(array, dtype=transforms.dtype))
 
 
 def restore_grid(grid, state: dict | None, source):

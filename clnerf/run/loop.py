@@ -39,7 +39,7 @@ from ..models.renderer import SceneBounds
 from ..outputs.camera_paths import orbit_camera
 from .checkpoint import atomic_file, save_checkpoint
 from .evaluation import evaluate_views, spread_order
-from .step import TrainConfig, Trainer, view_renderer
+from .step import TrainConfig, Trainer, resolved_appearance, view_renderer
 
 # Training seconds of the held-out evaluations: round times that runs of any
 # length share (so curves compare), then every EVAL_EVERY_S.
@@ -95,6 +95,7 @@ class Run:
 
     def __init__(self, rt, dataset, config: TrainConfig, out, data_info: dict,
                  resume: dict | None = None):
+        config = resolved_appearance(config, dataset)
         self.rt, self.dataset, self.config = rt, dataset, config
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -135,10 +136,13 @@ class Run:
         hide from the loss behind a ReLU): then raise, keeping the last good
         checkpoint."""
         state = self.trainer.state_arrays()
-        for k, p in enumerate(state["params"]):
+        named = [(f"parameter {k}", p) for k, p in enumerate(state["params"])]
+        if state["transforms"] is not None:
+            named.append(("the colour transforms (appearance)", state["transforms"]))
+        for name, p in named:
             if not np.isfinite(p).all():
                 raise NumericalError(
-                    f"training diverged by step {self.trainer.step_count}: parameter {k} holds "
+                    f"training diverged by step {self.trainer.step_count}: {name} holds "
                     f"non-finite values; the last good checkpoint is "
                     f"{self.out / 'checkpoint.npz'}")
         save_checkpoint(self.out / "checkpoint.npz", self.run_record(), **state)
@@ -151,7 +155,10 @@ class Run:
 
     def evaluate(self, views, write_renders: bool = False, progress: bool = False) -> dict:
         """Score the held-out ``views`` (indices into the test split) and log
-        the row; renders if asked."""
+        the row; renders if asked. Views that are no training image are
+        rendered with the mean colour transform (appearance on)."""
+        if self.trainer.transforms is not None:
+            self.eval_renderer.set_held_out_transform(self.trainer.transforms.get())
         result = evaluate_views(self.eval_renderer, self.dataset.test, views,
                                 self.dataset.background, progress=progress,
                                 renders=self.out / "renders" if write_renders else None)

@@ -7,9 +7,10 @@ range, so that a bad one is a :class:`DataError` naming it
 a crash or a silent misreading later.
 
 Fields missing from ``train_config`` and ``model_config`` take their
-defaults (an older clnerf may not have written a newer option); unknown ones
-are refused (a newer clnerf may have given them a meaning this one would
-ignore).
+defaults (an older clnerf may not have written a newer option), except where
+a run written before the option existed meant something else
+(TRAIN_CONFIG_BEFORE); unknown ones are refused (a newer clnerf may have
+given them a meaning this one would ignore).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from ..data.lens import COEFFICIENTS, LENS_MODELS, PINHOLE
 from ..errors import DataError
 from ..models import MODELS
 from ..stages.loss import LOSS_DEFINES
-from .step import TrainConfig
+from .step import APPEARANCE_CHOICES, TrainConfig
 
 DTYPES = ("float32", "float64")
 SCENE_KINDS = ("auto", "bounded", "unbounded")
@@ -142,11 +143,14 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
     "grid_update_every": integer(1),
     "march_steps_per_diagonal": integer(1),
     "scene": one_of(SCENE_KINDS),
+    "appearance": one_of(APPEARANCE_CHOICES),
     "target_samples": integer(0),
     "max_batch_rays": integer(1),
     "seed": integer(0, MAX_SEED),
     "dtype": one_of(DTYPES),
 }
+# what a run record written before an option existed means by its absence
+TRAIN_CONFIG_BEFORE = {"appearance": "off"}  # no colour transforms
 CAMERA_RULES = {"up": vector(3, FINITE), "centre": vector(3, FINITE), "radius": POSITIVE,
                 "elevation_deg": number("a number in [-90, 90]", lambda value: abs(value) <= 90),
                 "intrinsics": vector(4, FINITE), "height": integer(1), "width": integer(1),
@@ -220,7 +224,7 @@ def train_config_from(run: dict, source) -> TrainConfig:
     _refuse_unknown(stored, TRAIN_CONFIG_RULES, where, "TrainConfig")
     for key, value in stored.items():
         TRAIN_CONFIG_RULES[key](value, f"{where}.{key}")
-    return TrainConfig(**stored)
+    return TrainConfig(**{**TRAIN_CONFIG_BEFORE, **stored})
 
 
 def model_config_from(run: dict, config: TrainConfig, source):

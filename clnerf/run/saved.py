@@ -2,8 +2,8 @@
 grid, for ``clnerf eval``, ``render`` and ``--resume``.
 
 What a render needs is all in the checkpoint (parameters, grid densities and
-bitfield, the scene record), so a loaded model renders the pixels the run
-rendered.
+bitfield, the training images' colour transforms, the scene record), so a
+loaded model renders the pixels the run rendered.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import DataError
 from ..models import MODELS
 from ..models.renderer import Renderer, SceneBounds
 from .checkpoint import load_checkpoint, restore_grid, restore_parameters
@@ -42,6 +43,7 @@ class SavedModel:
     field: object  # the model's field, parameters loaded
     grid: object | None  # its occupancy grid as trained, None for a model without one
     bounds: SceneBounds
+    transforms: np.ndarray | None  # real [N, 12], the images' colour transforms (appearance on)
 
     @property
     def scene(self) -> dict:
@@ -52,8 +54,10 @@ class SavedModel:
         return np.asarray(self.scene["background"], np.float32)
 
     def renderer(self) -> Renderer:
-        """The view renderer the run evaluated with."""
-        return view_renderer(self.field.rt, self.field, self.bounds, self.config, self.grid)
+        """The view renderer the run evaluated with (with the mean colour
+        transform of its training images, appearance on)."""
+        return view_renderer(self.field.rt, self.field, self.bounds, self.config, self.grid,
+                             self.transforms)
 
 
 def load_saved_model(rt, path) -> SavedModel:
@@ -70,4 +74,9 @@ def load_saved_model(rt, path) -> SavedModel:
                          contraction=scene["contraction"])
     grid = make_grid(rt, dtype, bounds, config)
     restore_grid(grid, checkpoint["grid"], source)
-    return SavedModel(source, run, config, field, grid, bounds)
+    transforms = checkpoint["transforms"]
+    if (transforms is not None) != (config.appearance == "on"):
+        holds = "no colour transforms" if transforms is None else "colour transforms"
+        raise DataError(f"{source}: run.train_config.appearance is {config.appearance!r} but "
+                        f"the checkpoint holds {holds}")
+    return SavedModel(source, run, config, field, grid, bounds, transforms)

@@ -1,14 +1,16 @@
 """One training step of a radiance field, entirely on the device.
 
     pick random pixels of all training images -> their target colours
-    -> rays -> render (clip, sample, field, composite) -> colour loss
-    -> backward through compositing and the field -> Adam
+    -> rays -> render (clip, sample, field, composite)
+    [-> each ray's image's colour transform (appearance on)] -> colour loss
+    -> backward through [the colour transform,] compositing and the field -> Adam
 
 The host enqueues kernels only; it reads the loss back when it logs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,9 +19,12 @@ from ..errors import DataError
 from ..models import MODELS
 from ..models.renderer import Renderer, SceneBounds
 from ..stages.adam import Adam, ExponentialDecay
+from ..stages.appearance import Appearance, identity_transforms
 from ..stages.loss import ColourLoss
 from ..stages.rays import Rays
-from .checkpoint import restore_grid, restore_parameters
+from .checkpoint import restore_appearance, restore_grid, restore_parameters
+
+APPEARANCE_CHOICES = ("auto", "on", "off")
 
 
 @dataclass
@@ -45,6 +50,9 @@ class TrainConfig:
     grid_update_every: int = 16  # steps between occupancy grid updates
     march_steps_per_diagonal: int = 512  # march step = box diagonal / this (with a grid)
     scene: str = "auto"  # bounded, unbounded (contracted beyond the box) or auto: from the data
+    # per-image colour transforms (clnerf.stages.appearance): on, off, or auto:
+    # on for photographs, off for renders (resolved_appearance)
+    appearance: str = "auto"
     target_samples: int = 0  # adapt rays per step to about this many samples; 0: fixed
     max_batch_rays: int = 1 << 15  # upper bound of the adapted rays per step
     seed: int = 0  # parameter initialisation and ray/sample draws
@@ -59,6 +67,12 @@ class TrainConfig:
 
 class Trainer:
     """Holds the device copy of the training split, the model and its optimizer.
+
+    With ``config.appearance`` "on", each training image also has a colour
+    transform (:mod:`clnerf.stages.appearance`), trained by the same Adam
+    after the field's parameters; "auto" must have been resolved from the
+    data first (:func:`resolved_appearance`, as a Run does): a Trainer
+    trains without transforms unless told "on".
 
     Args:
         rt: the runtime.
@@ -79,7 +93,14 @@ class Trainer:
         self.grid = make_grid(rt, dtype, bounds, config)
         self.renderer = Renderer(rt, dtype, self.field, bounds, config.n_samples, self.grid)
         self.loss_stage = ColourLoss(rt, dtype, config.loss)
-        self.optimizer = Adam(self.field.parameters(), rt, betas=(0.9, config.adam_beta2),
+        self.n_images, self.height, self.width = train.images.shape[:3]
+        # transforms, dtransforms: real [N, 12] (clnerf.stages.appearance), or None
+        self.transforms = self.dtransforms = None
+        if config.appearance == "on":
+            self.appearance = Appearance(rt, dtype)
+            self.transforms = rt.to_device(identity_transforms(self.n_images, dtype))
+            self.dtransforms = rt.zeros(self.transforms.shape, dtype)
+        self.optimizer = Adam(self.parameters(), rt, betas=(0.9, config.adam_beta2),
                               eps=config.adam_eps)
         self.schedule = ExponentialDecay(config.lr, config.lr_final, config.decay_steps,
                                          config.warmup_steps)
@@ -92,7 +113,6 @@ class Trainer:
         self.distortion = (None if train.distortion is None
                            else rt.to_device(train.distortion.astype(dtype)))
         self.background = rt.to_device(np.asarray(background, dtype))
-        self.n_images, self.height, self.width = train.images.shape[:3]
         self.step_count = 0
         self.samples_seen = 0  # network samples of all steps (forward, backward, Adam)
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
@@ -108,6 +128,15 @@ class Trainer:
         self._target = rt.empty((b, 3), dtype)
         self._rays = (rt.empty((b, 3), dtype), rt.empty((b, 3), dtype))
         self._dcolor = rt.empty((b, 3), dtype)
+        if self.transforms is not None:
+            # the transformed colours and the gradient of the rendered ones
+            self._shown, self._drendered = rt.empty((b, 3), dtype), rt.empty((b, 3), dtype)
+
+    def parameters(self) -> list:
+        """(param, grad) pairs in the optimizer's order: the field's, then
+        the colour transforms (appearance on)."""
+        own = [] if self.transforms is None else [(self.transforms, self.dtransforms)]
+        return self.field.parameters() + own
 
     def _adapt_batch(self):
         """Keep samples per step near target_samples (see adapted_batch_rays)."""
@@ -131,7 +160,13 @@ class Trainer:
             distortion=self.distortion, out=self._rays)
         color, _, _ = self.renderer.forward(origins, directions, self.background,
                                             cfg.seed, self.step_count, jitter=True)
-        _, dcolor = self.loss_stage.forward(color, target, self._dcolor, self._loss)
+        shown = color
+        if self.transforms is not None:
+            shown = self.appearance.forward(self.transforms, color, image_index, out=self._shown)
+        _, dcolor = self.loss_stage.forward(shown, target, self._dcolor, self._loss)
+        if self.transforms is not None:
+            dcolor = self.appearance.backward(self.transforms, color, image_index, dcolor,
+                                              self.dtransforms, dcolor=self._drendered)
         self.renderer.backward(dcolor)
         self.samples_seen += self.renderer.n_evaluated
         # skipped on the device if the loss is not finite (see diagnose)
@@ -148,11 +183,13 @@ class Trainer:
                 "samples_per_ray": self.samples_per_ray}
 
     def state_arrays(self) -> dict:
-        """Host copies of the parameters, Adam's state and the occupancy
-        grid's (None without one), as :func:`save_checkpoint` takes them."""
+        """Host copies of the parameters, Adam's state, the occupancy grid's
+        and the colour transforms (None without them), as
+        :func:`save_checkpoint` takes them."""
         return {"params": [p.get() for p, _ in self.field.parameters()],
                 "adam_state": self.optimizer.state_dict(),
-                "grid_state": None if self.grid is None else self.grid.state()}
+                "grid_state": None if self.grid is None else self.grid.state(),
+                "transforms": None if self.transforms is None else self.transforms.get()}
 
     def restore(self, checkpoint: dict):
         """Continue from a checkpoint (:func:`clnerf.run.saved.read_run_checkpoint`)
@@ -160,6 +197,7 @@ class Trainer:
         have taken next."""
         source, run = checkpoint["path"], checkpoint["run"]
         restore_parameters(self.field, checkpoint["params"], source)
+        restore_appearance(self.transforms, checkpoint["transforms"], source)
         try:
             self.optimizer.load_state_dict(checkpoint["adam"])
         except ValueError as exc:
@@ -178,9 +216,12 @@ class Trainer:
         skips a step whose loss is not finite), sample positions, field
         density and colour, rendered colour, loss, parameter gradients.
         """
-        params = self.field.parameters()
+        params = self.parameters()
         checks = [(f"parameter {k} (before the step)", p) for k, (p, _) in enumerate(params)]
-        checks += self.renderer.stage_outputs() + [("loss", self._loss)]
+        checks += self.renderer.stage_outputs()
+        if self.transforms is not None:
+            checks.append(("transformed colour (appearance)", self._shown))
+        checks.append(("loss", self._loss))
         checks += [(f"gradient of parameter {k} (backward)", g) for k, (_, g) in enumerate(params)]
         for name, buffer in checks:
             values = buffer.get()
@@ -208,15 +249,30 @@ def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: fl
     return (b if abs(b - batch_rays) > 0.1 * batch_rays else batch_rays), samples_per_ray
 
 
+def resolved_appearance(config: TrainConfig, dataset) -> TrainConfig:
+    """``config`` with appearance "auto" decided by the data: "on" for
+    photographs (:attr:`clnerf.data.Dataset.photographs`), whose exposure
+    and white balance drift from shot to shot, "off" for renders."""
+    if config.appearance != "auto":
+        return config
+    return dataclasses.replace(config, appearance="on" if dataset.photographs else "off")
+
+
 RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views
 
 
-def view_renderer(rt, field, bounds: SceneBounds, config: TrainConfig, grid) -> Renderer:
+def view_renderer(rt, field, bounds: SceneBounds, config: TrainConfig, grid,
+                  transforms=None) -> Renderer:
     """A renderer for whole views through the field's occupancy grid (None
     for a model without one), with early ray termination (colour error below
-    RENDER_TRANSMITTANCE_STOP)."""
-    return Renderer(rt, np.dtype(config.dtype), field, bounds, config.n_samples, grid,
-                    transmittance_stop=RENDER_TRANSMITTANCE_STOP)
+    RENDER_TRANSMITTANCE_STOP); given the training images' colour
+    ``transforms`` (real [N, 12], host), it renders with their mean
+    (:meth:`Renderer.set_held_out_transform`)."""
+    renderer = Renderer(rt, np.dtype(config.dtype), field, bounds, config.n_samples, grid,
+                        transmittance_stop=RENDER_TRANSMITTANCE_STOP)
+    if transforms is not None:
+        renderer.set_held_out_transform(transforms)
+    return renderer
 
 
 def make_grid(rt, dtype, bounds: SceneBounds, config: TrainConfig):

@@ -1,0 +1,98 @@
+/* appearance.cl: per-image affine colour transforms of rendered ray colours.
+ *
+ * Ray r belongs to training image i = image_index[r]; its composited colour
+ * c = color[r] (real [3]) becomes
+ *   c' = A_i c + b_i,   A_i = I + D_i,
+ * with transforms: real [N, 12], row i = (D_i row-major [9], b_i [3]): the
+ * parameters are the offsets from the identity, so zeros are the identity.
+ * Backward, with g = dout[r] = dL/dc':
+ *   dcolor[r] = A_i^T g = g + D_i^T g                       (one work-item per ray)
+ *   dD_i = sum_{r: image r = i} g c^T,  db_i = sum g         (one work-item per image)
+ * The per-image sums walk the rays in order, so they are the same on every
+ * run and need no atomics; each adds its rays in chunks of CHUNK_RAYS
+ * (a partial sum per chunk, then the partials), so that a float32 sum of n
+ * rays rounds like one of CHUNK_RAYS + n / CHUNK_RAYS terms rather than n.
+ *
+ * Build define: CHUNK_RAYS.
+ */
+
+/* Row i of transforms: (D rows 0, 1, 2, b). */
+inline void load_transform(__global const real *transforms, int i,
+                           real3 *d0, real3 *d1, real3 *d2, real3 *b)
+{
+    const __global real *t = transforms + 12 * i;
+    *d0 = vload3(0, t);
+    *d1 = vload3(1, t);
+    *d2 = vload3(2, t);
+    *b = vload3(3, t);
+}
+
+/* image_index: int32 [R]; color, out: real [R, 3] (out may not alias color) */
+__kernel void appearance_forward(const int n_rays,
+                                 __global const real *transforms,
+                                 __global const int *image_index,
+                                 __global const real *color,
+                                 __global real *out)
+{
+    const int r = get_global_id(0);
+    if (r >= n_rays)
+        return;
+    real3 d0, d1, d2, b;
+    load_transform(transforms, image_index[r], &d0, &d1, &d2, &b);
+    const real3 c = vload3(r, color);
+    vstore3(c + ((real3)(dot(d0, c), dot(d1, c), dot(d2, c)) + b), r, out);
+}
+
+/* image_index: int32 [R]; dout, dcolor: real [R, 3] */
+__kernel void appearance_backward_color(const int n_rays,
+                                        __global const real *transforms,
+                                        __global const int *image_index,
+                                        __global const real *dout,
+                                        __global real *dcolor)
+{
+    const int r = get_global_id(0);
+    if (r >= n_rays)
+        return;
+    real3 d0, d1, d2, b;
+    load_transform(transforms, image_index[r], &d0, &d1, &d2, &b);
+    const real3 g = vload3(r, dout);
+    vstore3(g + (g.x * d0 + g.y * d1 + g.z * d2), r, dcolor);
+}
+
+/* One work-item per image, n_images of them.
+ * image_index: int32 [R]; color, dout: real [R, 3];
+ * dtransforms: real [N, 12] (overwritten: rows of dD, then db) */
+__kernel void appearance_backward_transforms(const int n_rays,
+                                             const int n_images,
+                                             __global const int *image_index,
+                                             __global const real *color,
+                                             __global const real *dout,
+                                             __global real *dtransforms)
+{
+    const int i = get_global_id(0);
+    if (i >= n_images)
+        return;
+    real3 s0 = 0, s1 = 0, s2 = 0, sb = 0;  /* sums of the chunk partials */
+    for (int start = 0; start < n_rays; start += CHUNK_RAYS) {
+        const int stop = min(n_rays, start + CHUNK_RAYS);
+        real3 p0 = 0, p1 = 0, p2 = 0, pb = 0;  /* the chunk's partial sums */
+        for (int r = start; r < stop; ++r) {
+            if (image_index[r] != i)
+                continue;
+            const real3 c = vload3(r, color), g = vload3(r, dout);
+            p0 += g.x * c;
+            p1 += g.y * c;
+            p2 += g.z * c;
+            pb += g;
+        }
+        s0 += p0;
+        s1 += p1;
+        s2 += p2;
+        sb += pb;
+    }
+    __global real *dt = dtransforms + 12 * i;
+    vstore3(s0, 0, dt);
+    vstore3(s1, 1, dt);
+    vstore3(s2, 2, dt);
+    vstore3(sb, 3, dt);
+}
