@@ -253,8 +253,8 @@ def appearance_description(appearance: str, chosen: str) -> str:
     """One line on whether the run has per-image colour transforms, and why."""
     how = ("on: a colour transform per training image, their mean for held-out views"
            if appearance == "on" else "off: one colour for every image")
-    why = "from the data: photographs" if chosen == "auto" and appearance == "on" else (
-        "from the data: renders" if chosen == "auto" else f"--appearance {chosen}")
+    why = f"--appearance {chosen}" if chosen != "auto" else "from the data: " + (
+        "photos whose exposure may vary" if appearance == "on" else "renders or an LLFF capture")
     return f"{how} ({why}; --appearance {'off' if appearance == 'on' else 'on'} to change)"
 
 
@@ -421,8 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--appearance", choices=["auto", "on", "off"],
                        help="on: an affine colour transform per training image (exposure and "
                             "white balance that drift between photos), the mean one for "
-                            "held-out views; default auto: on for photographs (LLFF, COLMAP, "
-                            "photos without alpha), off for renders")
+                            "held-out views; default auto: on for COLMAP models and "
+                            "instant-ngp / nerfstudio photos without alpha, off for renders and "
+                            "LLFF captures")
     train.add_argument("--config", metavar="FILE.json",
                        help="set any training or model setting from a JSON file (keys "
                             "train_config, model_config, data; a run folder's config.json "

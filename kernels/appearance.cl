@@ -13,7 +13,7 @@
  * (a partial sum per chunk, then the partials), so that a float32 sum of n
  * rays rounds like one of CHUNK_RAYS + n / CHUNK_RAYS terms rather than n.
  *
- * Build define: CHUNK_RAYS.
+ * Build define: CHUNK_RAYS (a multiple of BLOCK).
  */
 
 /* Row i of transforms: (D rows 0, 1, 2, b). */
@@ -59,7 +59,20 @@ __kernel void appearance_backward_color(const int n_rays,
     vstore3(g + (g.x * d0 + g.y * d1 + g.z * d2), r, dcolor);
 }
 
-/* One work-item per image, n_images of them.
+/* The terms of ray r in the gradient of its image: rows of g c^T, and g. */
+inline void add_ray(int r, __global const real *color, __global const real *dout,
+                    real3 *p0, real3 *p1, real3 *p2, real3 *pb)
+{
+    const real3 c = vload3(r, color), g = vload3(r, dout);
+    *p0 += g.x * c;
+    *p1 += g.y * c;
+    *p2 += g.z * c;
+    *pb += g;
+}
+
+/* One work-item per image, n_images of them. The rays are scanned 16 at a
+ * time (one int16 compare skips a block holding none of the image's rays),
+ * the tail one by one.
  * image_index: int32 [R]; color, dout: real [R, 3];
  * dtransforms: real [N, 12] (overwritten: rows of dD, then db) */
 __kernel void appearance_backward_transforms(const int n_rays,
@@ -76,15 +89,17 @@ __kernel void appearance_backward_transforms(const int n_rays,
     for (int start = 0; start < n_rays; start += CHUNK_RAYS) {
         const int stop = min(n_rays, start + CHUNK_RAYS);
         real3 p0 = 0, p1 = 0, p2 = 0, pb = 0;  /* the chunk's partial sums */
-        for (int r = start; r < stop; ++r) {
-            if (image_index[r] != i)
+        int r = start;
+        for (; r + BLOCK <= stop; r += BLOCK) {
+            if (!any(vload16(0, image_index + r) == (int16)(i)))
                 continue;
-            const real3 c = vload3(r, color), g = vload3(r, dout);
-            p0 += g.x * c;
-            p1 += g.y * c;
-            p2 += g.z * c;
-            pb += g;
+            for (int k = r; k < r + BLOCK; ++k)
+                if (image_index[k] == i)
+                    add_ray(k, color, dout, &p0, &p1, &p2, &pb);
         }
+        for (; r < stop; ++r)
+            if (image_index[r] == i)
+                add_ray(r, color, dout, &p0, &p1, &p2, &pb);
         s0 += p0;
         s1 += p1;
         s2 += p2;

@@ -145,12 +145,15 @@ def test_bad_input_is_refused(rt):
     ("g + (g.x * d0 + g.y * d1 + g.z * d2)",
      "g + (real3)(dot(d0, g), dot(d1, g), dot(d2, g))"),  # A g instead of A^T g
     ("*b = vload3(3, t);", "*b = vload3(2, t);"),  # offset read from row 2 of D
-    ("if (image_index[r] != i)", "if (image_index[r] == i)"),  # other images' rays
+    ("if (!any(vload16(0, image_index + r) == (int16)(i)))",
+     "if (any(vload16(0, image_index + r) == (int16)(i)))"),  # the wrong blocks skipped
+    ("if (image_index[k] == i)", "if (image_index[k] != i)"),  # other images' rays
+    ("            if (image_index[r] == i)\n", "            if (image_index[r] >= 0)\n"),  # tail
     ("s0 += p0;", "s0 = p0;"),  # earlier chunks lost
     ("min(n_rays, start + CHUNK_RAYS)", "min(n_rays, start + CHUNK_RAYS - 1)"),  # rays skipped
     ("p1 += g.y * c;", "p1 += g.x * c;"),  # wrong outer product row
-], ids=["offset", "rows", "transpose", "offset-row", "image-match", "chunks", "chunk-end",
-        "outer"])
+], ids=["offset", "rows", "transpose", "offset-row", "block-skip", "image-match", "tail-match",
+        "chunks", "chunk-end", "outer"])
 def test_broken_kernel_is_caught(rt, rng, old, new):
     broken = Appearance(rt, "double", source=mutated_source("appearance.cl", old, new))
     errors = appearance_errors(broken, random_case(rng, np.float64, 3001, 6), F64_TOL)

@@ -1,13 +1,17 @@
 """Training with per-image appearance on photos whose exposure and white
 balance drift: the built-in scene with each training image's colours changed
-by a known affine transform (an exposure gain in [0.7, 1.3], a white-balance
-tint of a few percent per channel and a small black-level offset, chosen to
-average to the identity), trained with and without colour transforms and
-scored on the held-out views against the unchanged truth.
+by a known affine transform (an exposure gain in [0.6, 1.4], a white-balance
+tint of up to 10% per channel, a little cross-talk and a black-level offset
+of up to 0.05, shifted so that they average to the identity), trained with
+and without colour transforms and scored on the held-out views against the
+unchanged truth, which is what the mean transform renders.
 
-Measured after STEPS steps at 50x50: appearance on MEASURED_ON dB, off
-MEASURED_OFF dB; the learnt gains follow the applied ones (correlation
-MEASURED_CORR).
+Measured after STEPS steps of model ngp at 25x25 (seed 3): appearance on
+22.80 dB, off 20.36 dB, the unchanged photos 23.02 dB; the learnt gains
+follow the applied ones (correlation 0.97 or more per channel). Other seeds
+gave on - off = +1.2 and +2.7 dB. An exposure gain in [0.7, 1.3] with a 5%
+tint hurt training without transforms less and less reliably (on - off from
++0.1 to +1.5 dB over three seeds), too little to test for.
 """
 
 import dataclasses
@@ -25,7 +29,7 @@ from clnerf.run.loop import scene_bounds
 from clnerf.run.step import TrainConfig, Trainer, resolved_appearance, view_renderer
 from clnerf.stages.appearance import held_out_transform, matrices
 
-DOWNSCALE = 2
+DOWNSCALE = 4
 STEPS = 200
 
 
@@ -33,11 +37,11 @@ def drifting_transforms(rng, n_images):
     """A [N, 3, 3] and b [N, 3] of each photo: exposure x tint on the
     diagonal, a little cross-talk, an offset; their means are the identity
     and zero."""
-    exposure = rng.uniform(0.7, 1.3, n_images)
-    tint = rng.uniform(0.92, 1.08, (n_images, 3))
+    exposure = rng.uniform(0.6, 1.4, n_images)
+    tint = rng.uniform(0.9, 1.1, (n_images, 3))
     a = exposure[:, None, None] * (tint[:, :, None] * np.eye(3)
                                    + rng.normal(0, 0.02, (n_images, 3, 3)))
-    b = rng.uniform(-0.03, 0.03, (n_images, 3))
+    b = rng.uniform(-0.05, 0.05, (n_images, 3))
     a += np.eye(3) - a.mean(0)  # the mean photo is the truth
     b -= b.mean(0)
     return a, b
@@ -47,15 +51,15 @@ def drifting_transforms(rng, n_images):
 def drifting_scene():
     """(the built-in scene with drifting training photos, the applied A, b)."""
     scene = load_builtin(0, Downscale(DOWNSCALE), np.ones(3, np.float32), ("train", "test"))
-    a, b = drifting_transforms(np.random.default_rng(5), scene.train.num_views)
+    a, b = drifting_transforms(np.random.default_rng(7), scene.train.num_views)
     images = np.einsum("nij,nhwj->nhwi", a, scene.train.images) + b[:, None, None, :]
     train = dataclasses.replace(scene.train, images=images.astype(np.float32))
-    return dataclasses.replace(scene, train=train, photographs=True), a, b
+    return dataclasses.replace(scene, train=train, exposure_varies=True), a, b
 
 
 def trained(rt, scene, appearance: str):
     """(held-out PSNR, the learnt transforms or None, a renderer without them)."""
-    config = resolved_appearance(TrainConfig.for_model("ngp", seed=1, target_samples=16384,
+    config = resolved_appearance(TrainConfig.for_model("ngp", seed=3, target_samples=8192,
                                                        appearance=appearance), scene)
     bounds = scene_bounds(scene, config)
     trainer = Trainer(rt, scene.train, bounds, scene.background, config)
@@ -76,7 +80,7 @@ def render_view(renderer, split, view: int) -> np.ndarray:
 @pytest.fixture(scope="module")
 def both_runs(rt, drifting_scene):
     scene = drifting_scene[0]
-    return trained(rt, scene, "auto"), trained(rt, scene, "off")  # photographs: auto is on
+    return trained(rt, scene, "auto"), trained(rt, scene, "off")  # exposure varies: auto is on
 
 
 def test_colour_transforms_undo_drifting_exposure(both_runs, drifting_scene):
@@ -87,7 +91,7 @@ def test_colour_transforms_undo_drifting_exposure(both_runs, drifting_scene):
     gains = [np.corrcoef(learnt_a[:, c, c], applied_a[:, c, c])[0, 1] for c in range(3)]
     print(f"held-out PSNR: appearance on {on:.2f} dB, off {off:.2f} dB; "
           f"correlation of the gains {np.round(gains, 3)}")
-    assert on > off + 1.0, (on, off)
+    assert on > off + 1.2, (on, off)
     assert min(gains) > 0.9, gains
 
 
@@ -106,16 +110,18 @@ def test_held_out_views_are_rendered_with_the_mean_transform(both_runs, drifting
 
 # ------------------------------------------------------------ the option
 
-TINY = ["--model", "tiny", "--batch-rays", "64", "--samples", "8"]
+TINY = ["--model", "tiny", "--batch-rays", "64", "--samples", "8", "--downscale", "4"]
 
 
 def printed_appearance(capsys, *argv) -> str:
-    assert main(["train", *map(str, argv), "--print-config", "--quiet"]) == 0
+    assert main(["train", *map(str, argv), "--downscale", "4", "--print-config",
+                 "--quiet"]) == 0
     return json.loads(capsys.readouterr().out)["train_config"]["appearance"]
 
 
 def test_auto_is_resolved_from_the_data_and_config_files_set_it(capsys, tmp_path):
-    assert not load_builtin(0, Downscale(4), np.ones(3, np.float32), ("test",)).photographs
+    builtin = load_builtin(0, Downscale(4), np.ones(3, np.float32), ("test",))
+    assert not builtin.exposure_varies
     assert printed_appearance(capsys) == "off"  # the built-in scene: renders
     config = tmp_path / "config.json"
     config.write_text(json.dumps({"train_config": {"appearance": "on"}}))
@@ -124,8 +130,8 @@ def test_auto_is_resolved_from_the_data_and_config_files_set_it(capsys, tmp_path
 
 
 def test_the_choice_is_logged_recorded_and_kept_on_resume(capsys, tmp_path):
-    assert main(["train", *TINY, "--steps", "2", "--appearance", "on", "--out",
-                 str(tmp_path)]) == 0
+    assert main(["train", *TINY, "--steps", "2", "--appearance", "on", "--eval-views", "13",
+                 "--out", str(tmp_path)]) == 0
     err = capsys.readouterr().err
     assert "appearance on" in err and "--appearance off to change" in err
     record = json.loads((tmp_path / "config.json").read_text())
@@ -133,4 +139,5 @@ def test_the_choice_is_logged_recorded_and_kept_on_resume(capsys, tmp_path):
     assert main(["train", "--resume", str(tmp_path), "--steps", "4", "--appearance", "off",
                  "--quiet"]) == 2
     assert "--appearance off (the run has on)" in capsys.readouterr().err
-    assert main(["train", "--resume", str(tmp_path), "--steps", "4", "--quiet"]) == 0
+    assert main(["train", "--resume", str(tmp_path), "--steps", "4", "--eval-views", "13",
+                 "--quiet"]) == 0

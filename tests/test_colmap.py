@@ -116,7 +116,7 @@ def test_dataset_from_a_model(tmp_path, rng, kind):
     np.testing.assert_allclose(data.train.distortion[0], [k1, k2, p1, p2, 0.0], rtol=1e-6)
     np.testing.assert_allclose(data.points, points, rtol=1e-6)
     assert data.name == tmp_path.name and data.near < data.far
-    assert data.photographs
+    assert data.exposure_varies
 
 
 @pytest.mark.parametrize("kind", ["bin", "txt"])

@@ -165,7 +165,7 @@ def test_blender_own_test_split(blender):
     np.testing.assert_array_equal(data.aabb_min, [-1.5] * 3)
     np.testing.assert_array_equal(data.aabb_max, [1.5] * 3)
     assert (data.near, data.far) == (2.0, 6.0)
-    assert not data.photographs
+    assert not data.exposure_varies
 
 
 def test_blender_val_split_when_there_is_no_test_split(tmp_path, rng):
@@ -229,15 +229,15 @@ def test_ngp_camera_angle_and_box_from_aabb_scale(tmp_path, rng, aabb_scale):
     np.testing.assert_allclose(data.aabb_max, [0.5 / 0.33] * 3, rtol=1e-6)
     np.testing.assert_allclose(data.aabb_min, [-0.5 / 0.33] * 3, rtol=1e-6)
     assert data.unbounded == (aabb_scale > 1)
-    assert not data.photographs  # RGBA renders, whatever their box
+    assert not data.exposure_varies  # RGBA renders, whatever their box
 
 
 def test_nerfstudio_photos_are_unbounded_masked_objects_are_not(tmp_path, rng):
     write_ngp(tmp_path / "photos", [image[..., :3] for image in random_rgba(rng, 3)], fl_x=8.0)
     write_ngp(tmp_path / "masked", random_rgba(rng, 3), fl_x=8.0)
     photos, masked = load_dataset(tmp_path / "photos"), load_dataset(tmp_path / "masked")
-    assert photos.unbounded and photos.photographs
-    assert not masked.unbounded and not masked.photographs
+    assert photos.unbounded and photos.exposure_varies
+    assert not masked.unbounded and not masked.exposure_varies
 
 
 def test_ngp_offset_moves_the_box_as_instant_ngp_cycles_axes(tmp_path, rng):
@@ -288,7 +288,7 @@ def test_npz_values_intrinsics_and_split(tmp_path, rng):
     data = load_dataset(write_npz(tmp_path / "tiny.npz", images, focal=12.0), downscale=2)
     assert data.name == "tiny" and data.split_rule == EVERY_8TH_HELD_OUT
     assert data.train.alpha is None and data.test.num_views == 2
-    assert not data.photographs  # renders without alpha
+    assert not data.exposure_varies  # renders without alpha
     np.testing.assert_allclose(data.train.intrinsics, np.tile([6, 6, 2, 2], (7, 1)))
     expected = images[[0, 8]].reshape(2, 4, 2, 4, 2, 3).mean(axis=(2, 4))
     np.testing.assert_allclose(data.test.images, expected, atol=1e-6)

@@ -71,7 +71,7 @@ def test_poses_intrinsics_bounds_and_split(llff):
     np.testing.assert_allclose(data.train.intrinsics, [[FOCAL, FOCAL, WIDTH / 2, HEIGHT / 2]] * 8)
     np.testing.assert_allclose(data.test.depth_bounds, bounds[[0, 8]], rtol=1e-6)
     assert data.train.lens == "pinhole" and data.train.distortion is None
-    assert data.photographs
+    assert not data.exposure_varies  # appearance off by default (it cost 0.1-0.2 dB on fern)
     assert data.near == pytest.approx(0.9 * bounds[:, 0].min(), rel=1e-6)
     corner = math.sqrt(1 + (WIDTH / 2 / FOCAL) ** 2 + (HEIGHT / 2 / FOCAL) ** 2)
     assert data.far == pytest.approx(bounds[:, 1].max() * corner, rel=1e-6)

@@ -389,7 +389,7 @@ def load_colmap(folder: Path, model: Path, scale: Downscale, background, progres
     return Dataset(
         name=folder.name,
         source=str(folder),
-        photographs=True,
+        exposure_varies=True,
         **loaded,
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,

@@ -97,11 +97,12 @@ class Dataset:
     # Whether the scene goes on beyond the box (a real capture's background):
     # the box is then its foreground, and training contracts what lies beyond.
     unbounded: bool = False
-    # Whether the views are photographs (LLFF, COLMAP, instant-ngp / nerfstudio
-    # photos without alpha), whose exposure and white balance may drift from
-    # shot to shot, rather than renders (Blender, tiny-NeRF, the built-in
-    # scene): it turns per-image appearance on by default (clnerf.stages.appearance).
-    photographs: bool = False
+    # Whether the photos' exposure and white balance may drift from shot to
+    # shot: True for COLMAP models and instant-ngp / nerfstudio photos without
+    # alpha (casual captures); False for renders (Blender, tiny-NeRF, the
+    # built-in scene) and LLFF captures (on fern, colour transforms cost 0.1 to
+    # 0.2 dB). It turns per-image appearance on by default (clnerf.stages.appearance).
+    exposure_varies: bool = False
     # float32 [P, 3]: world positions of the scene points structure from motion
     # found (a COLMAP model's points3D), where the data has them; else None
     points: np.ndarray | None = None

@@ -59,7 +59,6 @@ def load_llff(folder: Path, scale: Downscale, background, progress: bool, splits
     return Dataset(
         name=folder.name,
         source=str(folder),
-        photographs=True,
         **loaded,
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,

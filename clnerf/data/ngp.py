@@ -50,17 +50,17 @@ def load_ngp(
                          progress)
     poses, intrinsics, (height, width) = camera_arrays(every_frame)
     decoded = next(split for split in loaded.values() if split is not None)
-    photographs = decoded.alpha is None  # photos of a whole scene, not of a masked object
+    photos = decoded.alpha is None  # photos of a whole scene, not of a masked object
     if any(field in document for field in NGP_FIELDS):
         aabb_min, aabb_max, unbounded = ngp_box(path, document)
     else:
         aabb_min, aabb_max = box_from_cameras(poses, intrinsics, width, height, str(path))
-        unbounded = photographs
+        unbounded = photos
     near, far = near_far_for_box(poses, aabb_min, aabb_max)
     return Dataset(
         name=name,
         source=str(path),
-        photographs=photographs,
+        exposure_varies=photos,
         **loaded,
         split_rule=EVERY_8TH_HELD_OUT,
         aabb_min=aabb_min,

@@ -51,7 +51,7 @@ class TrainConfig:
     march_steps_per_diagonal: int = 512  # march step = box diagonal / this (with a grid)
     scene: str = "auto"  # bounded, unbounded (contracted beyond the box) or auto: from the data
     # per-image colour transforms (clnerf.stages.appearance): on, off, or auto:
-    # on for photographs, off for renders (resolved_appearance)
+    # on where the data's exposure may vary, else off (resolved_appearance)
     appearance: str = "auto"
     target_samples: int = 0  # adapt rays per step to about this many samples; 0: fixed
     max_batch_rays: int = 1 << 15  # upper bound of the adapted rays per step
@@ -251,11 +251,13 @@ def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: fl
 
 def resolved_appearance(config: TrainConfig, dataset) -> TrainConfig:
     """``config`` with appearance "auto" decided by the data: "on" for
-    photographs (:attr:`clnerf.data.Dataset.photographs`), whose exposure
-    and white balance drift from shot to shot, "off" for renders."""
+    photos whose exposure and white balance may drift from shot to shot
+    (:attr:`clnerf.data.Dataset.exposure_varies`: COLMAP models,
+    instant-ngp / nerfstudio photos without alpha), "off" for renders and
+    LLFF captures."""
     if config.appearance != "auto":
         return config
-    return dataclasses.replace(config, appearance="on" if dataset.photographs else "off")
+    return dataclasses.replace(config, appearance="on" if dataset.exposure_varies else "off")
 
 
 RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views
