@@ -76,25 +76,56 @@ def sphere_colour(world, directions=None):
     return np.stack([red, 0.5 + 0.4 * u[:, 2], 0.5 + 0.4 * u[:, 0]], axis=1)
 
 
-def to_world(x):
+def to_world(x, contraction=False):
+    """World points of field coordinates x [n, 3]: in a contracted scene
+    the inverse of the contraction, c = 2 x, m = |c|_inf, y = c for m <= 1
+    and c / (m (2 - m)) beyond; then the box's unit cube back to the world."""
     centre, scale = box_to_unit_cube(BOX)
+    if contraction:
+        c = 2 * x
+        m = np.maximum(np.abs(c).max(axis=-1, keepdims=True), 1)
+        x = c / (m * (2 - m))
     return x / scale + centre
 
 
-def sphere_model(rt, grid=None) -> SavedModel:
-    """A SavedModel whose field is the analytic sphere (float32), rendered
-    with 512 stratified samples per ray (no grid) or through ``grid``."""
-    field = HostField(rt, np.float32, lambda x: sphere_density(to_world(x)),
-                      lambda x, d: sphere_colour(to_world(x), d), view_dependent=True)
+def to_field(world, contraction=False):
+    """Field coordinates of world points (the inverse of to_world)."""
+    centre, scale = box_to_unit_cube(BOX)
+    y = (world - centre) * scale
+    if not contraction:
+        return y
+    n = np.abs(y).max(axis=-1, keepdims=True)
+    return np.where(n <= 1, y / 2, (1 - 0.5 / n) * y / n)
+
+
+def sphere_model(rt, grid=None, contraction=False, centre=CENTRE) -> SavedModel:
+    """A SavedModel whose field is the analytic sphere around ``centre``
+    (float32), rendered with 512 stratified samples per ray (no grid) or
+    through ``grid``; with ``contraction``, BOX is the foreground of an
+    unbounded scene."""
+    offset = centre - CENTRE
+    field = HostField(rt, np.float32,
+                      lambda x: sphere_density(to_world(x, contraction) - offset),
+                      lambda x, d: sphere_colour(to_world(x, contraction) - offset, d),
+                      view_dependent=True)
     config = TrainConfig(n_samples=512)
-    run = {"scene": {"aabb": list(BOX), "background": [1.0, 1.0, 1.0]}}
-    return SavedModel("sphere", run, config, field, grid, SceneBounds(BOX, 0.5, 8.0))
+    bounds = SceneBounds(BOX, 0.5, 8.0, contraction)
+    run = {"scene": {"aabb": list(BOX), "contraction": contraction,
+                     "background": [1.0, 1.0, 1.0]}}
+    return SavedModel("sphere", run, config, field, grid, bounds, transforms=None)
 
 
 def sphere_grid(rt, occupied):
     grid = OccupancyGrid(rt, np.float32, BOX, occupied.shape[0])
     grid.set_occupancy(occupied)
     return grid
+
+
+def field_cells(world, g, contraction=False):
+    """Whether world points [n, 3] lie in the grid, and the cell (int [n,
+    3]) of a G^3 grid over the field coordinates that holds each."""
+    cell = np.floor((to_field(world, contraction) + 1) * g / 2).astype(int)
+    return ((cell >= 0) & (cell < g)).all(axis=1), np.clip(cell, 0, g - 1)
 
 
 # -- the lattice --------------------------------------------------------------
@@ -112,22 +143,28 @@ def test_lattice_covers_the_box_with_equal_spacing():
     np.testing.assert_allclose(flat.spacing, [0.01, 0.343 / 34, 0.001])
 
 
-def test_density_lattice_is_the_field_in_occupied_cells_and_zero_elsewhere(rt, rng):
+@pytest.mark.parametrize("contraction", [False, True])
+def test_density_lattice_is_the_field_in_occupied_cells_and_zero_elsewhere(rt, rng,
+                                                                           contraction):
+    """Bounded, the lattice covers BOX; contracted, a box twice its size,
+    half beyond the foreground: the field is sampled at the contracted
+    coordinates and the grid looked up there."""
     g = 8
     occupied = rng.uniform(size=(g, g, g)) < 0.3
-    model = sphere_model(rt)
-    lattice = Lattice.over(np.array(BOX, float), 40)
-    sigma = density_lattice(model.field, lattice, BOX, occupied, progress=False)
+    model = sphere_model(rt, contraction=contraction)
+    lo, hi = np.array(BOX[:3]), np.array(BOX[3:])
+    box = np.concatenate([1.5 * lo - 0.5 * hi, 1.5 * hi - 0.5 * lo]) if contraction else \
+        np.array(BOX, float)
+    lattice = Lattice.over(box, 40)
+    sigma = density_lattice(model.field, lattice, BOX, occupied, contraction, progress=False)
     # the reference: every lattice point, its cell looked up one by one
     points = np.stack(np.meshgrid(*[lattice.axis(a) for a in range(3)], indexing="ij"), -1)
     points = points.reshape(-1, 3)
-    lo, size = np.array(BOX[:3]), np.subtract(BOX[3:], BOX[:3])
-    cell = np.floor((points - lo) / size * g).astype(int)
-    inside = ((cell >= 0) & (cell < g)).all(axis=1)
-    in_occupied = np.zeros(len(points), bool)
-    in_occupied[inside] = occupied[tuple(cell[inside].T)]
+    inside, cell = field_cells(points, g, contraction)
+    in_occupied = inside & occupied[tuple(cell.T)]
     expected = np.where(in_occupied, sphere_density(points), 0.0).reshape(lattice.shape)
     assert in_occupied.any() and (~in_occupied).any()
+    assert (expected > 100).sum() > 40  # the sphere is in the lattice, partly occupied
     np.testing.assert_allclose(sigma, expected, rtol=1e-4, atol=1e-3)
 
 
@@ -143,20 +180,48 @@ def test_occupied_part_is_the_box_around_occupied_cells():
     assert occupied_part(box, BOX, None) is box
 
 
+def test_occupied_part_of_a_contracted_grid_holds_its_cells(rng):
+    """A contracted grid covers all of space: a cell in its middle half is
+    a box in the foreground, one beyond it a curved region, which the box
+    holds (checked on 20k points in it) without much room to spare."""
+    g = 16
+    for cell in [(5, 6, 9), (13, 7, 2), (2, 1, 14)]:  # in the foreground, beyond, a corner
+        occupied = np.zeros((g, g, g), bool)
+        occupied[cell] = True
+        part = occupied_part(np.array([-1e9] * 3 + [1e9] * 3), BOX, occupied, contraction=True)
+        inside = to_world(-1 + 2 * (np.array(cell) + rng.uniform(size=(20000, 3))) / g, True)
+        lo, hi = inside.min(axis=0), inside.max(axis=0)
+        assert (part[:3] <= lo).all() and (part[3:] >= hi).all()
+        assert (part[3:] - part[:3] < 1.2 * (hi - lo) + 1e-9).all(), (cell, part, lo, hi)
+    occupied[:] = False
+    occupied[15, 8, 8] = True  # the outermost shell reaches to infinity
+    part = occupied_part(np.array([-10.0] * 3 + [10.0] * 3), BOX, occupied, contraction=True)
+    assert part[3] == 10 and part[0] > 1.5
+    assert occupied_part(np.array(BOX, float), BOX, occupied, contraction=True) is None
+
+
 def test_occupied_cells_read_the_bitfield_in_cell_order(rt, rng):
     occupied = rng.uniform(size=(6, 6, 6)) < 0.5
     np.testing.assert_array_equal(occupied_cells(sphere_grid(rt, occupied)), occupied)
 
 
 def test_export_box_is_cut_to_the_scene_box():
-    scene = {"aabb": list(BOX)}
-    np.testing.assert_array_equal(export_box(scene), BOX)
-    np.testing.assert_array_equal(export_box(scene, [-9, 0, 0, 9, 0.5, 9]),
+    bounds = SceneBounds(BOX, 0.5, 8.0)
+    np.testing.assert_array_equal(export_box(bounds), BOX)
+    np.testing.assert_array_equal(export_box(bounds, [-9, 0, 0, 9, 0.5, 9]),
                                   [-1.5, 0, 0, 1.5, 0.5, 1.5])
     with pytest.raises(UsageError, match="each min below its max"):
-        export_box(scene, [0, 0, 0, 1, -1, 1])
+        export_box(bounds, [0, 0, 0, 1, -1, 1])
     with pytest.raises(UsageError, match="outside the scene box"):
-        export_box(scene, [2, 0, 0, 3, 1, 1])
+        export_box(bounds, [2, 0, 0, 3, 1, 1])
+
+
+def test_an_unbounded_scene_exports_its_foreground_or_the_box_given():
+    bounds = SceneBounds(BOX, 0.5, 8.0, contraction=True)
+    np.testing.assert_array_equal(export_box(bounds), BOX)
+    np.testing.assert_array_equal(export_box(bounds, [-9, 0, 0, 9, 0.5, 9]), [-9, 0, 0, 9, 0.5, 9])
+    with pytest.raises(UsageError, match="each min below its max"):
+        export_box(bounds, [0, 0, 0, 1, -1, 1])
 
 
 # -- meshes ------------------------------------------------------------------
@@ -268,16 +333,61 @@ def test_seen_points_are_those_in_front_of_the_depth_map():
     assert seen.tolist() == [True, True, False, False, False, True, False]
 
 
-def test_a_box_through_the_matter_closes_the_surface(rt, tmp_path):
+@pytest.mark.parametrize("seen", [False, True])
+def test_a_box_through_the_matter_closes_the_surface(rt, tmp_path, seen):
+    """Whole, or as the views see it: their rays are cut to the box, so
+    those from below see the cut face (uncut, they would see the lower half
+    of the sphere in front of it)."""
     model = sphere_model(rt)
     out = tmp_path / "half.ply"
     box = [-1.5, -1.0, 0.4, 1.5, 1.0, 1.5]  # the upper half of the sphere
-    export_mesh(model, [out], resolution=64, threshold=20.0, box=box, progress=False)
+    export_mesh(model, [out], resolution=64, threshold=20.0, box=box,
+                seen_by=sphere_views(20) if seen else None, progress=False)
     mesh = trimesh.load(out, process=False)
     assert mesh.is_watertight
     assert mesh.vertices[:, 2].min() >= 0.4 - 1e-6
     half = 2 / 3 * math.pi * level_radius(20.0) ** 3
     assert mesh.volume == pytest.approx(half, rel=0.03)
+
+
+def test_a_sphere_beyond_an_unbounded_scenes_foreground_is_meshed_through_the_contraction(
+        rt, tmp_path):
+    """The sphere stands beyond the foreground box, where the contraction
+    is not linear; a grid over the contracted space marks a shell of cells
+    around it, and the lattice over the --box given samples the field
+    through the contraction: the vertices lie on the level set, in the
+    sphere's colours."""
+    centre = np.array([2.4, 0.1, 0.5])  # |y|_inf = 1.6: beyond BOX along x
+    g = 64
+    with np.errstate(divide="ignore", invalid="ignore"):  # the outermost corners: at infinity
+        corners = to_world(-1 + 2 * np.stack(np.indices((g + 1,) * 3), -1) / g, True)
+        distance = np.linalg.norm(corners - centre, axis=-1) - RADIUS
+        diagonal = np.linalg.norm(corners[1:, 1:, 1:] - corners[:-1, :-1, :-1], axis=-1)
+    # a cell holds the surface if a corner of it lies within its diagonal of
+    # it (cells near the sphere are 0.2 to 0.4 across; far ones, larger than 1, are empty)
+    nearest = np.min([np.abs(distance[i:i + g, j:j + g, k:k + g])
+                      for i in (0, 1) for j in (0, 1) for k in (0, 1)], axis=0)
+    occupied = (nearest < diagonal) & (diagonal < 1)
+    assert 0.0005 < occupied.mean() < 0.03  # a shell, not all of space
+    model = sphere_model(rt, sphere_grid(rt, occupied), contraction=True, centre=centre)
+    out = tmp_path / "far.ply"
+    box = [1.5, -2.0, -1.5, 4.5, 2.0, 2.5]  # beyond the foreground (x < 1.5)
+    result = export_mesh(model, [out], resolution=120, threshold=20.0, box=box, progress=False)
+    mesh = trimesh.load(out, process=False)
+    radius = np.linalg.norm(mesh.vertices - centre, axis=1)
+    outer = radius > RADIUS
+    assert outer.mean() > 0.5
+    h = max(result["spacing"])
+    assert np.abs(radius[outer] - level_radius(20.0)).max() < 0.15 * h
+    # the outer surface is whole: its area is the sphere's
+    outer_faces = mesh.faces[outer[mesh.faces].all(axis=1)]
+    area = trimesh.Trimesh(mesh.vertices, outer_faces, process=False).area
+    assert area == pytest.approx(4 * math.pi * level_radius(20.0) ** 2, rel=0.03)
+    # the lattice covers the occupied cells in the box, less than the box
+    covered = np.multiply(result["spacing"], np.subtract(result["lattice"], 1))
+    assert (covered < 0.8 * np.subtract(box[3:], box[:3])).all(), covered
+    colours = mesh.visual.vertex_colors[outer, :3] / 255
+    assert np.abs(colours - sphere_colour(mesh.vertices[outer] - centre + CENTRE)).max() < 0.02
 
 
 def test_a_threshold_above_every_density_is_a_usage_error(rt, tmp_path):

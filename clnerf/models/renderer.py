@@ -36,17 +36,21 @@ class SceneBounds:
     ``contraction`` the box is the foreground of a scene that goes on to
     infinity: rays span [near, far] and the field sees contracted
     coordinates (``kernels/sampling.cl``, field_coordinates), marched with
-    steps uniform in contracted space beyond the box.
+    steps uniform in contracted space beyond the box. ``crop``, a box in
+    world units (an export's, clnerf.outputs), cuts the rays to it instead.
     """
 
     aabb: tuple  # (xmin, ymin, zmin, xmax, ymax, zmax)
     near: float
     far: float
     contraction: bool = False  # the L-inf scene contraction beyond the box
+    crop: tuple | None = None  # (xmin, ..., zmax): rays are clipped to this box instead
 
     @property
     def clip_box(self) -> tuple:
-        """The box rays are clipped to: the scene box, or all of space."""
+        """The box rays are clipped to: ``crop``, else the scene box, or all of space."""
+        if self.crop is not None:
+            return self.crop
         return self.aabb if not self.contraction else (-np.inf,) * 3 + (np.inf,) * 3
 
 

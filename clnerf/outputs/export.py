@@ -112,7 +112,8 @@ def add_export_command(sub, common):
                                         "pip install 'clnerf[export]'.")
     kinds = export.add_subparsers(dest="kind", required=True)
     box_help = ("the part of the scene to export, world units (default: the run's scene "
-                "box; a box reaching past it is cut to it)")
+                "box, for an unbounded run its foreground box; a box reaching past a bounded "
+                "run's scene box is cut to it)")
 
     mesh = kinds.add_parser("mesh", help="marching-cubes mesh of the density, vertex colours",
                             description="The density field sampled on a lattice over the "

@@ -1,8 +1,9 @@
 """A mesh of a trained field: ``clnerf export mesh``.
 
     density sigma on a lattice of spacing h over the occupied part of the box
-        (the field on the device, in chunks; 0 outside occupied cells, where
-        the renderer never samples)
+        (the field on the device, in chunks, at the lattice points' field
+        coordinates, through the contraction in an unbounded scene; 0 outside
+        occupied cells, where the renderer never samples)
     --marching cubes (scikit-image) at sigma = threshold--> triangles,
         outward normals (the density falls across the surface)
     --keep what the training views see: vertices on or in front of the
@@ -12,11 +13,13 @@
         a ray from v + h n along -n, rendered by the run's own renderer
         (occupancy grid, compositing) on black, divided by its opacity
 
-The lattice has ``resolution`` points along the longest side of the
-occupied box and as many along the others as keep the spacing (nearly) the
-same, from face to face of the box; it is padded with a layer of zeros, so
-the surface is closed, on the box's faces, where the box cuts through
-matter.
+The box is ``--box`` or the scene box (an unbounded scene's foreground
+box; :mod:`clnerf.outputs.region`); the rendered rays are cut to it, so
+what lies outside neither hides nor colours what is inside. The lattice has ``resolution`` points
+along the longest side of the occupied part of the box and as many along
+the others as keep the spacing (nearly) the same, from face to face; it is
+padded with a layer of zeros, so the surface is closed, on the box's faces,
+where the box cuts through matter.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from ..errors import UsageError
 from ..models.renderer import render_image, render_rays
 from ..run.step import march_step_size
 from ..stages.blocked import to_blocked
-from ..stages.sampling import box_to_unit_cube
+from ..stages.sampling import field_coordinates
 from .depth_maps import seen_points, z_depth
 from .region import export_box, format_box, occupied_cells, occupied_part
 
@@ -76,29 +79,42 @@ class Lattice:
         return self.origin[a] + self.spacing[a] * np.arange(self.shape[a])
 
 
-def density_lattice(field, lattice: Lattice, aabb, occupied, progress: bool = True) -> np.ndarray:
+def lattice_in_occupied(lattice: Lattice, aabb, occupied, contraction: bool = False):
+    """Flat indices, int [P], of the points of ``lattice`` whose field
+    coordinates f (:func:`clnerf.stages.sampling.field_coordinates`,
+    through the contraction with ``contraction``) fall in an occupied cell
+    of ``occupied`` (bool [G, G, G]; None: every cell): the cell the march
+    looks up, q = floor((f + 1) G / 2); a point whose q leaves the grid
+    (outside a bounded scene's box) is in none. Slab by slab along x."""
+    g = 1 if occupied is None else occupied.shape[0]
+    inside = np.ones((g, g, g), bool) if occupied is None else occupied
+    yz = np.stack(np.meshgrid(lattice.axis(1), lattice.axis(2), indexing="ij"), -1).reshape(-1, 2)
+    found = []
+    for i, x in enumerate(lattice.axis(0)):
+        world = np.column_stack([np.full(len(yz), x), yz])
+        q = np.floor((field_coordinates(world, aabb, contraction) + 1) * (g / 2)).astype(int)
+        if contraction:  # every point is in the grid (up to rounding, as the march clamps)
+            q = np.clip(q, 0, g - 1)
+        in_grid = np.flatnonzero(((q >= 0) & (q < g)).all(axis=1))
+        q = q[in_grid]
+        found.append(i * len(yz) + in_grid[inside[q[:, 0], q[:, 1], q[:, 2]]])
+    return np.concatenate(found)
+
+
+def density_lattice(field, lattice: Lattice, aabb, occupied, contraction: bool = False,
+                    progress: bool = True) -> np.ndarray:
     """The field's density sigma, float32 [n_x, n_y, n_z], at the points of
     ``lattice`` that lie in occupied cells (bool [G, G, G] over the scene
-    box ``aabb``, None: every cell), 0 at the others.
+    box ``aabb``, contracted beyond it with ``contraction``; None: every
+    cell; :func:`lattice_in_occupied`), 0 at the others.
 
     ``field.forward(positions, directions, n)`` takes blocked positions
-    real [NB, 3, 16] in [-1, 1]^3 (the scene box mapped to the unit cube);
-    it runs on LATTICE_CHUNK points at a time.
+    real [NB, 3, 16] in field coordinates; it runs on LATTICE_CHUNK points
+    at a time.
     """
-    aabb = np.asarray(aabb, float)
     rt, dtype = field.rt, field.dtype
-    # per axis: the cell of each lattice coordinate, -1 outside the box
-    g = 1 if occupied is None else occupied.shape[0]
-    cells = []
-    for a in range(3):
-        c = np.floor((lattice.axis(a) - aabb[a]) / (aabb[a + 3] - aabb[a]) * g).astype(int)
-        cells.append(np.where((c >= 0) & (c < g), c, -1))
-    inside = np.ones((g, g, g), bool) if occupied is None else occupied
-    # a layer of empty cells at index -1 (np.pad puts it at both ends)
-    padded = np.pad(inside, ((0, 1),) * 3)
-    evaluated = np.flatnonzero(padded[np.ix_(*cells)])
+    evaluated = lattice_in_occupied(lattice, aabb, occupied, contraction)
     sigma = np.zeros(lattice.shape, np.float32)
-    centre, scale = box_to_unit_cube(aabb)
     up = np.zeros((LATTICE_CHUNK, 3), dtype)
     up[:, 2] = 1  # the density does not depend on the direction
     directions = rt.to_device(to_blocked(up))
@@ -109,8 +125,9 @@ def density_lattice(field, lattice: Lattice, aabb, occupied, progress: bool = Tr
             n = points.size
             ijk = np.stack(np.unravel_index(points, lattice.shape), axis=1)
             world = lattice.origin + lattice.spacing * ijk
-            # positions: real [NB, 3, 16] in [-1, 1]^3
-            positions = rt.to_device(to_blocked(((world - centre) * scale).astype(dtype)))
+            # positions: real [NB, 3, 16], field coordinates
+            f = field_coordinates(world, aabb, contraction).astype(dtype)
+            positions = rt.to_device(to_blocked(f))
             values, _ = field.forward(positions, directions[:positions.shape[0]], n)
             sigma.reshape(-1)[points] = values[:n].get()
             bar.update(n)
@@ -146,9 +163,10 @@ def surface(sigma: np.ndarray, lattice: Lattice, threshold: float):
 
 def vertex_colours(renderer, vertices: np.ndarray, normals: np.ndarray, spacing: float):
     """RGB float [V, 3] in [0, 1]: what a camera at ``vertices + spacing
-    normals`` (``spacing``: the lattice's) looking along ``-normals`` sees, rendered on black by
-    ``renderer`` (its near plane at 0: the rays start inside the box) and
-    divided by the ray's opacity; black where nothing stops the ray."""
+    normals`` (``spacing``: the lattice's) looking along ``-normals`` sees,
+    rendered on black by ``renderer`` (its near plane well inside
+    ``spacing``: the rays start inside the box) and divided by the ray's
+    opacity; black where nothing stops the ray."""
     image = render_rays(renderer, vertices + spacing * normals, -normals, np.zeros(3))
     opacity = image["opacity"][:, None]
     return np.clip(image["color"] / np.maximum(opacity, 1e-6), 0, 1)
@@ -196,27 +214,29 @@ def export_mesh(model, outs, resolution: int = DEFAULT_RESOLUTION,
     import trimesh
 
     threshold = default_threshold(model) if threshold is None else threshold
-    aabb = np.asarray(model.bounds.aabb, float)
-    wanted = export_box(model.scene, box)
+    bounds = model.bounds
+    wanted = export_box(bounds, box)
     occupied = None if model.grid is None else occupied_cells(model.grid)
-    region = occupied_part(wanted, aabb, occupied)
+    region = occupied_part(wanted, bounds.aabb, occupied, bounds.contraction)
     if region is None:
         raise UsageError(f"the box {format_box(wanted)} holds no occupied cell of the run's "
                          "occupancy grid: nothing to mesh")
     lattice = Lattice.over(region, resolution)
-    sigma = density_lattice(model.field, lattice, aabb, occupied, progress)
+    sigma = density_lattice(model.field, lattice, bounds.aabb, occupied, bounds.contraction,
+                            progress)
     vertices, faces, normals = surface(sigma, lattice, threshold)
     level_set_triangles = int(faces.shape[0])
     if seen_by is not None:
         tolerance = SEEN_TOLERANCE_STEPS * march_step_size(model.bounds, model.config)
-        seen = seen_vertices(model.renderer(), seen_by, vertices, tolerance, model.background,
-                             progress)
+        seen = seen_vertices(model.renderer(crop=wanted), seen_by, vertices, tolerance,
+                             model.background, progress)
         faces, vertices, normals = keep_vertices(seen, faces, vertices, normals)
         if faces.shape[0] == 0:
             raise UsageError("no part of the surface is seen by the views: nothing to write "
                              "(--keep-hidden writes the whole surface)")
-    colours = vertex_colours(model.renderer(near=0.0), vertices, normals,
-                             float(lattice.spacing.max()))
+    h = float(lattice.spacing.max())
+    # near > 0: a contracted scene without a grid spaces its samples by 1 / t
+    colours = vertex_colours(model.renderer(near=0.1 * h, crop=wanted), vertices, normals, h)
     mesh = trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False,
                            vertex_colors=np.round(colours * 255).astype(np.uint8))
     for out in outs:

@@ -1,10 +1,13 @@
 """A point cloud of a trained field: ``clnerf export points``.
 
-Every pixel of the chosen training views is rendered by the run's renderer;
-each opaque one (opacity > 0.5) gives one point where its ray ends, at the
-rendered depth, coloured with the rendered colour less the background
-(:func:`clnerf.outputs.depth_maps.view_points`). Points outside the export
-box are dropped; ``max_points`` keeps a uniform random subset.
+Every pixel of the chosen training views is rendered by the run's renderer,
+its ray cut to the export box (what lies outside it, such as an unbounded
+scene's background, neither hides what is inside nor blends into its
+depth); each opaque one (opacity > 0.5) gives one point where its ray ends,
+at the rendered depth, coloured with the rendered colour less the
+background (:func:`clnerf.outputs.depth_maps.view_points`). Points outside
+the box (by rounding) are dropped; ``max_points`` keeps a uniform random
+subset.
 """
 
 from __future__ import annotations
@@ -53,8 +56,8 @@ def export_points(model, views, out, box=None, max_points: int | None = None, se
     returns what the command prints."""
     import trimesh
 
-    box = export_box(model.scene, box)
-    renderer = model.renderer()
+    box = export_box(model.bounds, box)
+    renderer = model.renderer(crop=box)
     positions, colours = [], []
     for v in tqdm(range(views.num_views), unit="view", disable=not progress, leave=False,
                   desc="points"):

@@ -70,11 +70,14 @@ class SavedModel:
                             allow_outside=allow_outside, seed=self.config.seed,
                             progress=progress)
 
-    def renderer(self, near: float | None = None) -> Renderer:
+    def renderer(self, near: float | None = None, crop=None) -> Renderer:
         """The view renderer the run evaluated with (with the mean colour
         transform of its training images, appearance on); ``near`` replaces
-        the scene's near plane (0 for rays that start inside the box)."""
+        the scene's near plane (0 for rays that start inside the box),
+        ``crop`` (a box, world units) cuts the rays to it (SceneBounds.crop)."""
         bounds = self.bounds if near is None else replace(self.bounds, near=near)
+        if crop is not None:
+            bounds = replace(bounds, crop=tuple(float(v) for v in crop))
         return view_renderer(self.field.rt, self.field, bounds, self.config, self.grid,
                              self.transforms)
 

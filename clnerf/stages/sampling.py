@@ -242,3 +242,19 @@ def box_to_unit_cube(aabb):
         return np.zeros(3), np.ones(3)
     lo, hi = np.asarray(aabb[:3], float), np.asarray(aabb[3:], float)
     return (lo + hi) / 2, 2 / (hi - lo)
+
+
+def field_coordinates(x, aabb, contraction: bool = False) -> np.ndarray:
+    """``kernels/sampling.cl``'s field_coordinates on the host, float64:
+    world points x [..., 3] to the field's coordinates in [-1, 1]^3, y =
+    (x - centre) * scale (the box to [-1, 1]^3), and with ``contraction``
+    (an unbounded scene) y / 2 for |y|_inf <= 1 and (2 - 1 / n) y / n / 2
+    beyond, n = |y|_inf."""
+    centre, scale = box_to_unit_cube(aabb)
+    y = (np.asarray(x, float) - centre) * scale
+    if not contraction:
+        return y
+    n = np.abs(y).max(axis=-1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        beyond = (2 - 1 / n) * (y / n)
+    return np.where(n <= 1, y, beyond) * 0.5
