@@ -25,7 +25,8 @@ exit status:
   2    bad usage or data: arguments, dataset files, checkpoints
   {INTERRUPTED}  training stopped by SIGINT or SIGTERM, after saving (--resume continues)
 """
-RUN_FILES = ("checkpoint.npz", "metrics.jsonl", "psnr_vs_time.png", "config.json")
+RUN_FILES = ("checkpoint.npz", "metrics.jsonl", "psnr_vs_time.png", "config.json",
+             "cameras.json")
 RUN_SETTINGS = {  # train options that a run keeps for good (by dest), with their flags
     "model": "--model", "batch_rays": "--batch-rays", "n_samples": "--samples", "lr": "--lr",
     "seed": "--seed", "scene": "--scene", "downscale": "--downscale",
@@ -34,6 +35,7 @@ CONFIG_SETTINGS = ("batch_rays", "n_samples", "lr", "seed", "scene")  # those Tr
 NEW_RUN_DEFAULTS = {"model": "ngp", "downscale": 1, "background": (1.0, 1.0, 1.0)}
 RUNS_FOLDER = "runs"  # where a run without --out goes: runs/<data name>[-k]
 VIDEO_WRITERS = {".gif": (), ".mp4": ("av", "imageio_ffmpeg")}  # suffix: modules, any of
+LOOPBACK = "127.0.0.1"  # where the viewer listens unless --host says otherwise
 
 
 def cmd_devices(args) -> int:
@@ -123,8 +125,17 @@ def cmd_train(args) -> int:
     from .run.saved import read_run_checkpoint
     from .run.step import TrainConfig
     from .runtime import Runtime
+    from .view.cameras import CAMERAS_FILE, TrainingCameras
 
     given = {dest: getattr(args, dest) for dest in RUN_SETTINGS if getattr(args, dest) is not None}
+    if args.view:  # before the data is read: a missing viser or a taken port shows at once
+        from .view import require_viser
+        from .view.viewer import check_address
+
+        require_viser()
+        check_address(args.host, args.port)
+    elif args.port or args.host != LOOPBACK:
+        raise UsageError("--port and --host are the viewer's: they go with --view")
     if args.resume and (args.config or args.print_config):
         raise UsageError("--resume continues a run with its own settings: --config and "
                          "--print-config are for new runs (its config.json holds them)")
@@ -182,12 +193,19 @@ def cmd_train(args) -> int:
             f"{config.march_steps_per_diagonal} (from the pixel footprint unless set; "
             "--print-config shows every setting)")
     (out / "config.json").write_text(json.dumps(run.run_record(), indent=2) + "\n")
+    TrainingCameras.of_split(dataset.train).write(out / CAMERAS_FILE)
     minutes, steps = args.minutes, args.steps
     if minutes is None and steps is None:
         minutes = DEFAULT_MINUTES
-    final = run.train(RunOptions(minutes=minutes, steps=steps,
-                                 checkpoint_every_s=args.checkpoint_every,
-                                 eval_views_every=args.eval_views, progress=not args.quiet))
+    hook = training_view(args, run, out) if args.view else None
+    try:
+        final = run.train(RunOptions(minutes=minutes, steps=steps,
+                                     checkpoint_every_s=args.checkpoint_every,
+                                     eval_views_every=args.eval_views, progress=not args.quiet,
+                                     hook=hook))
+    finally:
+        if hook is not None:
+            hook.viewer.close()
     steps_done = run.trainer.step_count
     print(json.dumps({"step": steps_done, "train_seconds": round(run.train_seconds, 2),
                       "steps_per_s": round(steps_done / max(run.train_seconds, 1e-9), 2),
@@ -196,6 +214,24 @@ def cmd_train(args) -> int:
                       "test_views": final["n_views"],
                       "interrupted": final["interrupted"], "out": str(out)}))
     return INTERRUPTED if final["interrupted"] else 0
+
+
+def training_view(args, run, out: Path):
+    """The viewer of a training run (``--view``), its page's address printed."""
+    from .run.loop import read_metrics
+    from .run.step import view_renderer
+    from .view.cameras import TrainingCameras
+    from .view.viewer import TRAINING_SHARE, TrainingView, Viewer
+
+    trainer = run.trainer
+    viewer = Viewer(view_renderer(run.rt, trainer.field, run.bounds, run.config, trainer.grid),
+                    run.dataset.background, run.run_record()["scene"]["camera"],
+                    TrainingCameras.of_split(run.dataset.train), args.host, args.port,
+                    f"clnerf: training {out.name}", share=TRAINING_SHARE)
+    print(f"clnerf: viewer at {viewer.url} (training {out}; it stops when training ends)",
+          file=sys.stderr, flush=True)
+    metrics = out / "metrics.jsonl"
+    return TrainingView(viewer, read_metrics(metrics) if metrics.is_file() else [])
 
 
 def new_run_settings(args, given: dict):
@@ -318,19 +354,21 @@ def cmd_render(args) -> int:
 
     model = load_saved_model(Runtime(args.device), args.checkpoint)
     camera = model.scene["camera"]
+    width, height = args.size or (camera["width"], camera["height"])
     if args.orbit:
         poses = orbit_poses(camera, args.orbit)
-        intrinsics = np.tile(np.float32(camera["intrinsics"]), (args.orbit, 1))
+        scale = np.float32([width / camera["width"], height / camera["height"]] * 2)
+        intrinsics = np.tile(np.float32(camera["intrinsics"]) * scale, (args.orbit, 1))
     else:
         poses, intrinsics = cameras_from_file(Path(args.poses), camera,
-                                              model.run["data"]["downscale"])
+                                              model.run["data"]["downscale"], (height, width))
     renderer = model.renderer()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     frames = []
     for k, (pose, intr) in enumerate(tqdm(list(zip(poses, intrinsics)), unit="view",
                                           disable=args.quiet, leave=False)):
-        image = to_uint8(render_image(renderer, pose, intr, camera["height"], camera["width"],
+        image = to_uint8(render_image(renderer, pose, intr, height, width,
                                       model.background)["color"])
         iio.imwrite(out / f"{k:04d}.png", image)
         frames.append(image)
@@ -343,6 +381,62 @@ def cmd_render(args) -> int:
     print(json.dumps({"views": len(frames), "out": str(out),
                       "video": None if not args.video else str(args.video)}))
     return 0
+
+
+def cmd_view(args) -> int:
+    """Serve a page on which a browser looks around a trained run."""
+    from .run.saved import load_saved_model
+    from .runtime import Runtime
+    from .view import require_viser
+    from .view.cameras import CAMERAS_FILE, TrainingCameras
+    from .view.viewer import Viewer, check_address
+
+    require_viser()
+    check_address(args.host, args.port)
+    model = load_saved_model(Runtime(args.device), args.run)
+    cameras_file = Path(model.path).parent / CAMERAS_FILE
+    cameras = TrainingCameras.read(cameras_file) if cameras_file.is_file() else None
+    if cameras is None and not args.quiet:
+        print(f"clnerf: no {cameras_file}: the training cameras are not drawn",
+              file=sys.stderr)
+    viewer = Viewer(model.renderer(), model.background, model.scene["camera"], cameras,
+                    args.host, args.port, f"clnerf: {Path(model.path).parent.name}")
+    print(f"clnerf: viewer at {viewer.url} (Ctrl-C stops it)", flush=True)
+    try:
+        viewer.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.close()
+    return 0
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """WxH as (width, height)."""
+    parts = text.lower().split("x")
+    try:
+        size = tuple(int(v) for v in parts)
+    except ValueError:
+        size = ()
+    if len(size) != 2 or min(size) < 1:
+        raise argparse.ArgumentTypeError(f"expected WxH in pixels, e.g. 800x600, got {text!r}")
+    return size
+
+
+def port_number(text: str) -> int:
+    value = _number(text, int)
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port in [0, 65535], got {text}")
+    return value
+
+
+def add_viewer_address(parser, what: str):
+    parser.add_argument("--port", type=port_number, default=0,
+                        help=f"{what} port (default 0: a free one, printed)")
+    parser.add_argument("--host", default=LOOPBACK,
+                        help=f"{what} address to listen on (default {LOOPBACK}: this machine "
+                             "only; another address exposes the page and the model to whoever "
+                             "reaches it: see the README)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -398,6 +492,11 @@ def build_parser() -> argparse.ArgumentParser:
                             "end; `clnerf eval RUN` scores all of them later)")
     train.add_argument("--checkpoint-every", type=positive_float, default=30.0, metavar="S",
                        help="wall-clock seconds between checkpoints (default 30)")
+    train.add_argument("--view", action="store_true",
+                       help="serve a page that shows the model as it trains (needs the view "
+                            "extra); it renders only for a connected browser, between steps, "
+                            "in at most a few percent of the time")
+    add_viewer_address(train, "with --view: the page's")
     train.set_defaults(func=cmd_train)
 
     evaluate = sub.add_parser("eval", help="PSNR of a checkpoint on a dataset split")
@@ -422,13 +521,25 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--video", type=video_file,
                         help="also write the frames as FILE.gif or FILE.mp4")
     render.add_argument("--fps", type=positive_float, default=24.0)
+    render.add_argument("--size", type=image_size, metavar="WxH",
+                        help="render W x H pixels (default: the model's size); the cameras' "
+                             "intrinsics are scaled to it")
     render.set_defaults(func=cmd_render)
 
-    for p in (train, evaluate, render):
+    view = sub.add_parser("view", help="look around a trained run in the browser",
+                          description="Serve a page on which the mouse orbits (left drag), "
+                                      "pans (right drag) and zooms (wheel) around a trained "
+                                      "run, rendered by clnerf (needs the view extra).")
+    view.add_argument("run", help="a run folder or its checkpoint.npz")
+    add_viewer_address(view, "the page's")
+    view.set_defaults(func=cmd_view)
+
+    for p in (train, evaluate, render, view):
         p.add_argument("--device", help="OpenCL device: P:D indices or a name substring")
+        p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
+    for p in (train, evaluate, render):
         p.add_argument("--allow-outside", action="store_true",
                        help="accept image paths outside the dataset folder")
-        p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
 
     # `clnerf bench`: the benchmark tool (clnerf/bench/, also tools/bench.py)
     from .bench.cli import add_bench_command

@@ -1,7 +1,8 @@
 # Sourced by tools/train.sh and tools/test.sh as `source venv.sh EXTRAS`
-# (EXTRAS may be ""): create .venv beside the repository (once) and install
-# clnerf into it with those extras. torch (test extra only) is pinned to the
-# CPU build that pip finds locally. An install is stamped as good only when
+# (EXTRAS is "", view or test): create .venv beside the repository (once) and
+# install clnerf into it with those extras (view: the browser viewer; test:
+# the test tools, the viewer's included). torch (test extra only) is pinned to
+# the CPU build that pip finds locally. An install is stamped as good only when
 # every pip step succeeded and clnerf imports; a failed one prints pip's
 # output and stops.
 set -euo pipefail
@@ -9,8 +10,8 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${CLNERF_VENV:-$root/.venv}"
 extras="$1"
 case "$extras" in
-    "" | test) ;;
-    *) echo "tools/venv.sh: unknown extras '$extras' (expected \"\" or test)" >&2; exit 2 ;;
+    "" | view | test) ;;
+    *) echo "tools/venv.sh: unknown extras '$extras' (expected \"\", view or test)" >&2; exit 2 ;;
 esac
 if [ ! -x "$venv/bin/python" ]; then
     python3 -m venv "$venv"

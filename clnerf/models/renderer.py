@@ -191,6 +191,26 @@ def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, widt
     """Render one view; returns host arrays color [H, W, 3], opacity and depth [H, W].
 
     cam_to_world: real [4, 4]; intrinsics: (fx, fy, cx, cy); background: real [3].
+    Rays go in batches of :func:`balanced_chunk` (:func:`render_batches`).
+    """
+    n = height * width
+    color = np.empty((n, 3), renderer.dtype)
+    opacity = np.empty(n, renderer.dtype)
+    depth = np.empty(n, renderer.dtype)
+    for start, stop, c, a, z in render_batches(renderer, cam_to_world, intrinsics, height,
+                                               width, background, chunk):
+        color[start:stop], opacity[start:stop], depth[start:stop] = c, a, z
+    return {"color": color.reshape(height, width, 3), "opacity": opacity.reshape(height, width),
+            "depth": depth.reshape(height, width)}
+
+
+def render_batches(renderer: Renderer, cam_to_world, intrinsics, height: int, width: int,
+                   background, chunk: int = 8192):
+    """Render one view batch by batch: yields (start, stop, color real [m, 3],
+    opacity real [m], depth real [m]) host arrays of the pixels start .. stop
+    (row-major, m = stop - start) in order; a caller may pause between
+    batches (each batch's work is finished and read back when it is yielded).
+
     Rays go in batches of :func:`balanced_chunk` (the last one padded with
     repeated pixels; each ray's result does not depend on its batch).
     """
@@ -200,9 +220,6 @@ def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, widt
     bg = rt.to_device(np.asarray(background, dtype))
     n = height * width
     batch = balanced_chunk(n, chunk)
-    color = np.empty((n, 3), dtype)
-    opacity = np.empty(n, dtype)
-    depth = np.empty(n, dtype)
     image_index = rt.to_device(np.zeros(batch, np.int32))
     for start in range(0, n, batch):
         stop = min(n, start + batch)
@@ -210,8 +227,4 @@ def render_image(renderer: Renderer, cam_to_world, intrinsics, height: int, widt
         o, d = renderer.rays.from_pixels(image_index, rt.to_device(pixels), poses, intr, width)
         c, a, z = renderer.forward(o, d, bg)
         m = stop - start
-        color[start:stop] = c.get()[:m]
-        opacity[start:stop] = a.get()[:m]
-        depth[start:stop] = z.get()[:m]
-    return {"color": color.reshape(height, width, 3), "opacity": opacity.reshape(height, width),
-            "depth": depth.reshape(height, width)}
+        yield start, stop, c.get()[:m], a.get()[:m], z.get()[:m]

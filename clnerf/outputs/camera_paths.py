@@ -52,20 +52,23 @@ def orbit_poses(camera: dict, n_views: int) -> np.ndarray:
     return look_at(eyes, np.asarray(camera["centre"]), up)
 
 
-def cameras_from_file(path: Path, camera: dict, downscale: int) -> tuple[np.ndarray, np.ndarray]:
-    """The cameras of the frames of the transforms file ``path``, at the
-    model's resolution: poses float32 [N, 4, 4] and intrinsics float32 [N, 4]
-    (fx, fy, cx, cy). A frame's own intrinsics fields (in the frame or at the
-    top level; in pixels of the file's ``w`` x ``h``, else of the images the
-    run was trained on, ``downscale`` times the model's size) are used where
-    the file gives them, the training camera's (``camera``, a run record's
-    ``scene.camera``) elsewhere."""
+def cameras_from_file(path: Path, camera: dict, downscale: int,
+                      size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The cameras of the frames of the transforms file ``path``, for images
+    of ``size`` (H, W; default the model's): poses float32 [N, 4, 4] and
+    intrinsics float32 [N, 4] (fx, fy, cx, cy). A frame's own intrinsics
+    fields (in the frame or at the top level; in pixels of the file's ``w`` x
+    ``h``, else of the images the run was trained on, ``downscale`` times the
+    model's size) are used where the file gives them, the training camera's
+    (``camera``, a run record's ``scene.camera``) elsewhere; either is scaled
+    to ``size`` (x by the widths' ratio, y by the heights')."""
     document = read_json(path)
     frames = document.get("frames")
     if not isinstance(frames, list) or not frames:
         raise DataError(f"{path}: field 'frames' must be a non-empty list")
     top_level = camera_fields(document, f"{path}: ")
     height, width = camera["height"], camera["width"]
+    out_height, out_width = size or (height, width)
     poses, intrinsics = [], []
     for k, frame in enumerate(frames):
         where = f"{path}: frames[{k}]"
@@ -74,10 +77,11 @@ def cameras_from_file(path: Path, camera: dict, downscale: int) -> tuple[np.ndar
         poses.append(pose_matrix(frame.get("transform_matrix"), f"{where}.transform_matrix"))
         fields = {**top_level, **camera_fields(frame, f"{where}.")}
         if not has_focal(fields, "x"):
-            intrinsics.append(camera["intrinsics"])
-            continue
-        full_width = fields.get("w", width * downscale)
-        full_height = fields.get("h", height * downscale)
-        full = intrinsics_from_fields(fields, full_width, full_height, where, str(path))
-        intrinsics.append(np.multiply(full, width / full_width))
+            full, full_width, full_height = camera["intrinsics"], width, height
+        else:
+            full_width = fields.get("w", width * downscale)
+            full_height = fields.get("h", height * downscale)
+            full = intrinsics_from_fields(fields, full_width, full_height, where, str(path))
+        scale_x, scale_y = out_width / full_width, out_height / full_height
+        intrinsics.append(np.multiply(full, [scale_x, scale_y, scale_x, scale_y]))
     return np.stack(poses), np.asarray(intrinsics, np.float32)

@@ -71,6 +71,10 @@ class RunOptions:
     log_every: int = 10  # steps between metrics.jsonl training rows
     eval_views_every: int = 1  # evaluate every k-th held-out view (1: all of them)
     progress: bool = True  # show a progress bar
+    # told of every logged row (hook.logged(row)) and called after every step
+    # (hook.between_steps(run)), e.g. clnerf.view.viewer.TrainingView; it must
+    # not change the model
+    hook: object | None = None
 
 
 UNBOUNDED_FAR = 1000  # an unbounded scene's rays end this many box diagonals away
@@ -108,6 +112,7 @@ class Run:
         self.saved_step = -1  # the step of the last checkpoint written by this process
         self.eval_seconds = 0.0  # wall time of this process's evaluations before the final one
         self.seconds_per_sample = None  # of rendering, measured by the last evaluation
+        self.hook = None  # RunOptions.hook while training
         if resume is not None:
             self.trainer.restore(resume)
             run = resume["run"]
@@ -148,6 +153,8 @@ class Run:
     def log(self, row: dict):
         with open(self.out / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
+        if self.hook is not None:
+            self.hook.logged(row)
 
     def evaluate(self, views, write_renders: bool = False, progress: bool = False) -> dict:
         """Score the held-out ``views`` (indices into the test split) and log
@@ -209,6 +216,7 @@ class Run:
                    unit="step" if max_steps is not None else "s", disable=not options.progress,
                    dynamic_ncols=True, leave=False)
         start_seconds = self.train_seconds
+        self.hook = options.hook
         last_save = None  # wall clock of the last checkpoint (or of the first step)
         test_views = np.arange(0, self.dataset.test.num_views, options.eval_views_every)
         self.eval_order = test_views[spread_order(test_views.size)]
@@ -250,6 +258,8 @@ class Run:
                 if time.monotonic() - last_save >= options.checkpoint_every_s:
                     self.save()
                     last_save = time.monotonic()
+                if self.hook is not None:
+                    self.hook.between_steps(self)
         bar.close()
         if self.saved_step != trainer.step_count:
             self.save()
