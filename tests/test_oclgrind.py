@@ -4,7 +4,8 @@ misuse (see tests/oclgrind.py for how they run).
 
 The paths are the models' own: training steps of models ngp and tiny (rays,
 stratified sampling or marching through an occupancy grid with its updates,
-encodings, networks, field head, compositing, loss, Adam) and view renders
+encodings, networks, field head, compositing, per-image colour transforms
+for tiny, loss, Adam) and view renders
 (midpoints or marching, early ray termination), so every build-time
 specialisation they use is built, in float32 and float64. Layer widths,
 sample and ray counts are kernel arguments, not build defines, except the
@@ -47,7 +48,9 @@ MODELS = {
                 march_steps_per_diagonal=32,
                 model_config=dict(n_levels=4, log2_table_size=10, min_resolution=4,
                                   max_resolution=32)),
-    "tiny": dict(batch_rays=4, n_samples=8, model_config=dict(width=16, skip=2)),
+    # with per-image colour transforms (appearance), trained and rendered with their mean
+    "tiny": dict(batch_rays=4, n_samples=8, appearance="on",
+                 model_config=dict(width=16, skip=2)),
 }
 # Only the sampler is built otherwise for a contracted scene, so there ngp's
 # networks are narrower and its batch smaller (the fused networks take most
@@ -136,7 +139,8 @@ def test_oclgrind_training_steps_and_renders(grind, model, scene, dtype):
     trainer.step()
     assert np.isfinite(trainer.last_loss()).all()
     assert_no_reports(grind)
-    renderer = view_renderer(grind, trainer.field, bounds, config, trainer.grid)
+    transforms = None if trainer.transforms is None else trainer.transforms.get()
+    renderer = view_renderer(grind, trainer.field, bounds, config, trainer.grid, transforms)
     intrinsics = (4.0, 4.0, 2.0, 2.0)
     image = render_image(renderer, tiny_views(dtype).poses[0], intrinsics, 4, 4, (1.0, 1.0, 1.0))
     assert np.isfinite(image["color"]).all()

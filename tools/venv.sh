@@ -1,7 +1,9 @@
 # Sourced by tools/train.sh and tools/test.sh as `source venv.sh EXTRAS`
-# (EXTRAS: "" or a comma-separated list of test, intel, oclgrind): create .venv
-# beside the repository (once) and install clnerf into it with those extras. torch (test extra only) is pinned to the
-# CPU build that pip finds locally. An install is stamped as good only when
+# (EXTRAS: "" or a comma-separated list of view, test, intel, oclgrind):
+# create .venv beside the repository (once) and install clnerf into it with
+# those extras (view: the browser viewer; test: the test tools, the viewer's
+# included). torch (test extra only) is pinned to the CPU build that pip
+# finds locally. An install is stamped as good only when
 # every pip step succeeded and clnerf imports; a failed one prints pip's
 # output and stops.
 set -euo pipefail
@@ -11,9 +13,9 @@ extras="$1"
 IFS=, read -ra requested <<<"$extras"
 for extra in "${requested[@]}"; do
     case "$extra" in
-        test | intel | oclgrind) ;;
+        view | test | intel | oclgrind) ;;
         *) echo "tools/venv.sh: unknown extra '$extra' in '$extras' (expected \"\" or a" \
-                "comma-separated list of test, intel, oclgrind)" >&2; exit 2 ;;
+                "comma-separated list of view, test, intel, oclgrind)" >&2; exit 2 ;;
     esac
 done
 if [ ! -x "$venv/bin/python" ]; then

@@ -221,9 +221,13 @@ def balanced_chunk(n: int, chunk: int) -> int:
     return -(-per_batch // BLOCK) * BLOCK
 
 
-def render_rays(renderer: Renderer, origins, directions, background, chunk: int = 8192) -> dict:
-    """Render R rays given on the host; returns host arrays color [R, 3],
-    opacity [R] and depth [R] (see :class:`clnerf.stages.composite.Composite`).
+def render_ray_batches(renderer: Renderer, origins, directions, background,
+                       chunk: int = 8192):
+    """Render R rays given on the host batch by batch: yields (start, stop,
+    color real [m, 3], opacity real [m], depth real [m]) host arrays of rays
+    start .. stop (m = stop - start) in order (see
+    :class:`clnerf.stages.composite.Composite`); a caller may pause between
+    batches (each batch's work is finished and read back when it is yielded).
 
     origins, directions: real [R, 3] (unit directions); background: real [3].
     Rays go in batches of :func:`balanced_chunk` (the last one padded with
@@ -234,18 +238,25 @@ def render_rays(renderer: Renderer, origins, directions, background, chunk: int 
     bg = rt.to_device(np.asarray(background, dtype))
     n = origins.shape[0]
     batch = balanced_chunk(n, chunk)
-    color = np.empty((n, 3), dtype)
-    opacity = np.empty(n, dtype)
-    depth = np.empty(n, dtype)
     for start in range(0, n, batch):
         stop = min(n, start + batch)
         rays = np.arange(start, start + batch) % n  # fixed batch size
         c, a, z = renderer.forward(rt.to_device(origins[rays]), rt.to_device(directions[rays]),
                                    bg)
         m = stop - start
-        color[start:stop] = c.get()[:m]
-        opacity[start:stop] = a.get()[:m]
-        depth[start:stop] = z.get()[:m]
+        yield start, stop, c.get()[:m], a.get()[:m], z.get()[:m]
+
+
+def render_rays(renderer: Renderer, origins, directions, background, chunk: int = 8192) -> dict:
+    """Render R rays given on the host (:func:`render_ray_batches`); returns
+    host arrays color [R, 3], opacity [R] and depth [R]."""
+    n = len(origins)
+    color = np.empty((n, 3), renderer.dtype)
+    opacity = np.empty(n, renderer.dtype)
+    depth = np.empty(n, renderer.dtype)
+    for start, stop, c, a, z in render_ray_batches(renderer, origins, directions, background,
+                                                   chunk):
+        color[start:stop], opacity[start:stop], depth[start:stop] = c, a, z
     return {"color": color, "opacity": opacity, "depth": depth}
 
 

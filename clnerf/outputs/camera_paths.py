@@ -55,21 +55,25 @@ def orbit_poses(camera: dict, n_views: int) -> np.ndarray:
     return look_at(eyes, np.asarray(camera["centre"]), up)
 
 
-def cameras_from_file(path: Path, camera: dict, downscale: int):
-    """The cameras of the frames of the transforms file ``path``, at the
-    model's resolution: poses float32 [N, 4, 4], intrinsics float32 [N, 4]
-    (fx, fy, cx, cy) and lenses (model, coefficients or None) [N]. A frame's
-    own intrinsics and lens fields (in the frame or at the top level; in
-    pixels of the file's ``w`` x ``h``, else of the images the run was
-    trained on, ``downscale`` times the model's size) are used where the
-    file gives them, the training camera's (``camera``, a run record's
-    ``scene.camera``) elsewhere."""
+def cameras_from_file(path: Path, camera: dict, downscale: int,
+                      size: tuple[int, int] | None = None):
+    """The cameras of the frames of the transforms file ``path``, for images
+    of ``size`` (H, W; default the model's): poses float32 [N, 4, 4],
+    intrinsics float32 [N, 4] (fx, fy, cx, cy) and lenses (model,
+    coefficients or None) [N]. A frame's own intrinsics and lens fields (in
+    the frame or at the top level; in pixels of the file's ``w`` x ``h``,
+    else of the images the run was trained on, ``downscale`` times the
+    model's size) are used where the file gives them, the training camera's
+    (``camera``, a run record's ``scene.camera``) elsewhere; the intrinsics
+    are scaled to ``size`` (x by the widths' ratio, y by the heights'; the
+    lens coefficients act on normalised coordinates and stay)."""
     document = read_json(path)
     frames = document.get("frames")
     if not isinstance(frames, list) or not frames:
         raise DataError(f"{path}: field 'frames' must be a non-empty list")
     top_level = camera_fields(document, f"{path}: ")
     height, width = camera["height"], camera["width"]
+    out_height, out_width = size or (height, width)
     poses, intrinsics, lenses = [], [], []
     for k, frame in enumerate(frames):
         where = f"{path}: frames[{k}]"
@@ -78,14 +82,15 @@ def cameras_from_file(path: Path, camera: dict, downscale: int):
         poses.append(pose_matrix(frame.get("transform_matrix"), f"{where}.transform_matrix"))
         fields = {**top_level, **camera_fields(frame, f"{where}.")}
         if not has_focal(fields, "x"):
-            intrinsics.append(camera["intrinsics"])
+            full, full_width, full_height = camera["intrinsics"], width, height
             lenses.append((camera["lens"], tuple(camera["distortion"])))
-            continue
-        full_width = fields.get("w", width * downscale)
-        full_height = fields.get("h", height * downscale)
-        full = intrinsics_from_fields(fields, full_width, full_height, where, str(path))
-        intrinsics.append(np.multiply(full, width / full_width))
-        lenses.append(lens_from_fields(fields, where))
+        else:
+            full_width = fields.get("w", width * downscale)
+            full_height = fields.get("h", height * downscale)
+            full = intrinsics_from_fields(fields, full_width, full_height, where, str(path))
+            lenses.append(lens_from_fields(fields, where))
+        scale_x, scale_y = out_width / full_width, out_height / full_height
+        intrinsics.append(np.multiply(full, [scale_x, scale_y, scale_x, scale_y]))
     lenses = [_one_view(lens, str(path)) for lens in lenses]
     return np.stack(poses), np.asarray(intrinsics, np.float32), lenses
 
