@@ -151,8 +151,12 @@ def test_viewing_between_steps_leaves_training_bit_for_bit_as_it_was(tmp_path, m
     assert main([*argv, "--out", str(tmp_path / "plain")]) == 0
     assert main([*argv, "--out", str(tmp_path / "viewed"), "--view"]) == 0
     frames = clients[0].scene.frames
-    # one per step or so: a new page's quick frame (FIRST_MOVING_SCALE), then full ones
-    assert len(frames) >= 10 and frames[:2] == [((12, 16, 3), "jpeg"), ((48, 64, 3), "png")]
+    # one per step or so: a new page's coarsest frame, refined twofold per frame
+    # (1/16, 1/8, 1/4, 1/2), then full ones as the model moves on
+    assert len(frames) >= 10
+    assert frames[:5] == [((3, 4, 3), "jpeg"), ((6, 8, 3), "jpeg"), ((12, 16, 3), "jpeg"),
+                          ((24, 32, 3), "jpeg"), ((48, 64, 3), "png")]
+    assert all(frame == ((48, 64, 3), "png") for frame in frames[5:])
     plain, viewed = (load_checkpoint(tmp_path / name) for name in ("plain", "viewed"))
     assert plain["run"]["step"] == viewed["run"]["step"] == 12
     for a, b in [*zip(plain["params"], viewed["params"]), *zip(plain["adam"]["m"],

@@ -7,9 +7,11 @@ frustums in front of it):
 
 - while the camera moves, frames at a fraction of the canvas's resolution,
   chosen so that one takes about MOVING_FRAME_S, sent as JPEG;
-- once it has been still for SETTLE_S, the frame at the full canvas
-  resolution, sent as PNG (lossless: the pixels are the renderer's); a new
-  page gets a frame of the moving kind first, then the full one;
+- once it has been still for SETTLE_S, frames of twice the resolution of
+  the one on screen, up to the full canvas resolution, sent as PNG at full
+  resolution (lossless: the pixels are the renderer's); a new page starts
+  with a frame of the moving kind (the coarsest one before any frame has
+  been timed: early in training a frame is costly, and the budget small);
 - during training, the still frame again whenever the model has moved on.
 
 Frames are rendered one batch of rays at a time on the caller's thread, in
@@ -43,7 +45,8 @@ LOOPBACK = "127.0.0.1"
 SETTLE_S = 0.25  # a camera still for this long gets the full-resolution frame
 MOVING_FRAME_S = 0.1  # a frame while the camera moves takes about this long
 MIN_SCALE = 1 / 16  # the coarsest frame while moving, relative to the canvas
-FIRST_MOVING_SCALE = 1 / 4  # before any frame has been timed
+FIRST_MOVING_SCALE = MIN_SCALE  # before any frame has been timed
+REFINE_FACTOR = 2  # a still camera's next frame has this many times the resolution
 FULL_WHEN_ABOVE = 0.7  # a moving frame this close to the canvas's size is rendered full
 MOVING_JPEG_QUALITY = 85
 TRAINING_SHARE = 0.06  # of the wall-clock time, the most a training run's viewer renders
@@ -257,8 +260,9 @@ class Viewer:
             scale = self._moving_scale(camera)
         elif shown.version != version or shown.mode != mode:
             scale = 1.0 if still else self._moving_scale(camera)
-        elif shown.scale < 1 and still:
-            scale = 1.0
+        elif shown.scale < 1 and still:  # refine, a few frames on the way to the full one
+            scale = min(1.0, REFINE_FACTOR * shown.scale)
+            scale = 1.0 if scale >= FULL_WHEN_ABOVE else scale
         elif shown.model_step < self.model_step and still:
             scale = 1.0
         else:
