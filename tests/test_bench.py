@@ -351,6 +351,32 @@ def test_training_curves_of_both_backends(quick):
         assert finite_positive(t["samples_per_s"])
 
 
+def test_training_step_broken_down_by_stage(quick):
+    """Every model's step: stages that add up to its kernel time, which with
+    the host wait makes its wall time; rates where a stage has a work model."""
+    report, text = quick[0], quick[1]
+    entries = {e["model"]: e for e in report["step"]}
+    assert set(entries) == {"tiny", "ngp"}
+    for model, e in entries.items():
+        stages = {s["stage"]: s for s in e["stages"]}
+        assert {"mlp", "composite", "adam", "loss", "rays"} <= set(stages), model
+        assert math.isclose(sum(s["ms"] for s in e["stages"]), e["kernel_ms"], rel_tol=1e-9)
+        assert math.isclose(e["kernel_ms"] + e["idle_ms"], e["wall_ms"], rel_tol=1e-9)
+        assert 0 < e["kernel_ms"] <= e["wall_ms"] * 1.001, model  # profiling clock rounding
+        assert all(0 < s["share"] <= 1 and s["launches"] > 0 for s in e["stages"]), model
+        assert [s["ms"] for s in e["stages"]] == sorted((s["ms"] for s in e["stages"]),
+                                                        reverse=True)
+        assert "?" not in stages, "a kernel whose file is unknown"
+        assert stages["mlp"]["metric"] == "gflops" and finite_positive(stages["mlp"]["rate"])
+        assert 0 < stages["mlp"]["fraction_of_ceiling"] < 1.5, model
+        assert finite_positive(e["samples_per_s"]) and e["samples_per_step"] > 0
+        assert f"### One training step of {model}" in text
+    assert entries["ngp"]["stages"][0]["stage"] in {"mlp", "encoding_hash"}
+    hashed = {s["stage"]: s for s in entries["ngp"]["stages"]}["encoding_hash"]
+    assert hashed["metric"] == "gbps" and finite_positive(hashed["rate"])
+    assert "encoding_frequency" in {s["stage"] for s in entries["tiny"]["stages"]}
+
+
 NO_TORCH = "import sys; sys.modules['torch'] = None; from clnerf.cli import main; sys.exit(main())"
 
 

@@ -6,7 +6,9 @@ while :meth:`ProfiledRuntime.recording` is active, and which adds fixed build
 options (``-cl-fast-relaxed-math``, ...) to every program it builds, so that
 any stage built on it runs as a build-option variant without the stage
 knowing. The device time of one call of a stage is the sum of the
-``end - start`` profiling times of the events it launched.
+``end - start`` profiling times of the events it launched. It also knows
+which kernel file each kernel came from (:attr:`ProfiledRuntime.kernel_files`),
+so that events can be summed by stage.
 """
 
 from __future__ import annotations
@@ -34,28 +36,44 @@ class ProfiledRuntime(Runtime):
     def __init__(self, device=None, build_options: tuple[str, ...] = (), **runtime_options):
         super().__init__(device, profiling=True, **runtime_options)
         self.extra_options = tuple(build_options)
-        self._events: list | None = None
+        self._events: Recording | None = None
+        self.kernel_files: dict[str, str] = {}  # kernel name -> its file in kernels/
 
     def program(self, filename, real="float", defines=None, source=None, options=()):
         return super().program(filename, real, defines, source,
                                tuple(options) + self.extra_options)
 
-    def launch(self, *args, **kwargs):
-        event = super().launch(*args, **kwargs)
+    def kernel(self, filename, name, *args, **kwargs):
+        self.kernel_files[name] = filename
+        return super().kernel(filename, name, *args, **kwargs)
+
+    def launch(self, kernel, *args, **kwargs):
+        event = super().launch(kernel, *args, **kwargs)
         if self._events is not None:
             self._events.append(event)
+            self._events.kernels.append(kernel.function_name)
         return event
 
     @contextmanager
     def recording(self):
         """Collect the events of the kernels launched inside the block into
-        the yielded list (they may still be running when the block ends)."""
-        events: list = []
+        the yielded :class:`Recording` (they may still be running when the
+        block ends)."""
+        events = Recording()
         self._events = events
         try:
             yield events
         finally:
             self._events = None
+
+
+class Recording(list):
+    """The events of launched kernels, in launch order, with the name of
+    each one's kernel in :attr:`kernels` (same order)."""
+
+    def __init__(self):
+        super().__init__()
+        self.kernels: list[str] = []
 
 
 def device_seconds(events) -> float:

@@ -13,6 +13,10 @@ The JSON shape (other tools read it; extra keys may be added, none removed):
   ``seconds``, ``error``, ...}}
 - ``training``: list of {``model``, ``backend`` ("opencl" or "torch"),
   ``curve``: list of {``seconds``, ``psnr``, ``step``}, ...}
+- ``step``: list of {``model``, ``wall_ms``, ``kernel_ms``, ``idle_ms``,
+  ``samples_per_s``, ``stages``: list of {``stage``, ``ms``, ``share``,
+  ``launches``, ``metric``, ``rate``, ``fraction_of_ceiling``}, ...}
+  (clnerf.bench.step; absent from reports older than it)
 - ``host``, ``notes``, ``mode``, ``created``, ``elapsed_s``.
 """
 
@@ -116,7 +120,28 @@ def markdown(report: dict) -> str:
                           ", ".join(f"{p['seconds']:.3g}: {p['psnr']:.1f}" for p in t["curve"])]
                          for t in report["training"]])
         lines.append("")
+    for entry in report.get("step", []):
+        lines += step_markdown(entry) + [""]
     return "\n".join(lines)
+
+
+def step_markdown(entry: dict) -> list[str]:
+    """One model's training step by stage (clnerf.bench.step)."""
+    head = [f"### One training step of {entry['model']} ({entry['dataset']} "
+            f"{entry['height']}x{entry['width']}, {entry['dtype']})", "",
+            f"Mean of {entry['steps']} steps after {entry['warmup_steps']}: "
+            f"{entry['rays_per_step']} rays, {entry['samples_per_step']:.0f} network samples, "
+            f"{entry['wall_ms']:.1f} ms wall ({entry['samples_per_s'] / 1e3:.0f}k samples/s): "
+            f"kernels {entry['kernel_ms']:.1f} ms, device waiting for the host "
+            f"{entry['idle_ms']:.1f} ms ({100 * entry['idle_ms'] / entry['wall_ms']:.1f}%).", ""]
+    rows = [[s["stage"], s["ms"], 100 * s["share"], s["launches"],
+             _rate(s) if "metric" in s else "",
+             100 * s["fraction_of_ceiling"] if s.get("fraction_of_ceiling") else None]
+            for s in entry["stages"]]
+    rows.append(["(device waiting for the host)", entry["idle_ms"],
+                 100 * entry["idle_ms"] / entry["wall_ms"], None, "", None])
+    return head + _table(["stage", "ms per step", "% of step", "launches", "rate",
+                          "% of ceiling"], rows)
 
 
 NO_TORCH = "torch not installed"  # in the torch-only cells of a report made without torch
@@ -129,6 +154,8 @@ def _torch_columns(kernel: dict) -> list:
 
 
 def _rate(kernel: dict) -> str:
+    if "metric" in kernel:  # a step stage
+        return f"{kernel['rate']:.1f} {'GFLOP/s' if kernel['metric'] == 'gflops' else 'GB/s'}"
     if "gflops" in kernel:
         return f"{kernel['gflops']:.1f} GFLOP/s"
     return f"{kernel['gbps']:.1f} GB/s"
@@ -251,5 +278,10 @@ def summary(report: dict) -> str:
         lines.append(f"  train {t['model']} {t['backend']}: {t['final_psnr']:.2f} dB after "
                      f"{t['seconds']:.0f} s ({t['steps']} steps, "
                      f"{t['samples_per_s'] / 1e3:.0f}k samples/s)")
+    for entry in report.get("step", []):
+        top = ", ".join(f"{s['stage']} {100 * s['share']:.0f}%" for s in entry["stages"][:3])
+        lines.append(f"  step {entry['model']}: {entry['wall_ms']:.1f} ms, "
+                     f"{entry['samples_per_s'] / 1e3:.0f}k samples/s ({top}, waiting for the "
+                     f"host {100 * entry['idle_ms'] / entry['wall_ms']:.0f}%)")
     lines += [f"  note: {note}" for note in report["notes"]]
     return "\n".join(lines)

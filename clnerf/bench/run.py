@@ -22,9 +22,10 @@ from .curves import TrainingPlan, training_comparison
 from .profiling import ProfiledRuntime
 from .quadrature import fields, work_precision
 from .stages import StageBenchmark, Variant
+from .step import StepPlan, step_entries
 
 SCHEMA = "clnerf-bench/1"
-SECTIONS = ("kernels", "quadrature", "training")
+SECTIONS = ("kernels", "quadrature", "training", "step")
 FAST_MATH = ("-cl-fast-relaxed-math",)
 
 
@@ -52,8 +53,13 @@ class BenchConfig:
     wp_step_stiffness: tuple  # stiffness of the sphere-step fields
     wp_dtypes: tuple  # dtypes of the work-precision pipeline
     training: TrainingPlan
+    step: StepPlan  # the training-step breakdown
     data: str | None  # training data (None: the built-in scene)
     downscale: int  # of the training data
+
+
+# smaller models for a quick run: both training backends take tens of steps in 6 s
+QUICK_MODELS = {"tiny": {"width": 64, "depth": 2}, "ngp": {"n_levels": 8, "log2_table_size": 15}}
 
 
 def quick_config() -> BenchConfig:
@@ -68,10 +74,9 @@ def quick_config() -> BenchConfig:
         wp_step_stiffness=(10,), wp_dtypes=("float32",),
         training=TrainingPlan(seconds=6.0, min_steps=20, first_eval_s=1.5, eval_views=2,
                               train_overrides={},
-                              # smaller models: both backends take tens of steps in 6 s
-                              model_overrides={"tiny": {"width": 64, "depth": 2},
-                                               "ngp": {"n_levels": 8, "log2_table_size": 15}}),
-        data=None, downscale=2)
+                              model_overrides=QUICK_MODELS),
+        step=StepPlan(warmup=30, steps=10, model_overrides=QUICK_MODELS), data=None,
+        downscale=2)
 
 
 def full_config() -> BenchConfig:
@@ -88,7 +93,7 @@ def full_config() -> BenchConfig:
         wp_dtypes=("float32", "float64"),
         training=TrainingPlan(seconds=180.0, min_steps=20, first_eval_s=5.0, eval_views=4,
                               train_overrides={}, model_overrides={}),
-        data=None, downscale=1)
+        step=StepPlan(warmup=300, steps=50), data=None, downscale=1)
 
 
 def device_info(rt) -> dict:
@@ -206,8 +211,9 @@ def run_device(device, config: BenchConfig, sections=SECTIONS, log=lambda messag
         "kernels": lambda: kernel_rows(runtimes, ceilings, config, variants, with_torch, notes,
                                        log),
         "quadrature": lambda: quadrature_entries(plain, config, wp_dtypes, notes, log),
-        "training": lambda: training_entries(plain, config, with_torch, notes, log)}
-    for name, report_key in zip(SECTIONS, ("kernels", "work_precision", "training")):
+        "training": lambda: training_entries(plain, config, with_torch, notes, log),
+        "step": lambda: step_entries(plain, load_data(config), config.step, ceilings, log)}
+    for name, report_key in zip(SECTIONS, ("kernels", "work_precision", "training", "step")):
         report[report_key] = section(name, chosen[name]) if name in sections else []
     report["host"]["load_average_end"] = load_average()
     note = load_note(report["host"])
@@ -217,11 +223,16 @@ def run_device(device, config: BenchConfig, sections=SECTIONS, log=lambda messag
     return report
 
 
-def training_entries(rt, config: BenchConfig, with_torch: bool, notes, log) -> list[dict]:
-    """The ``training`` section, on the configured data."""
+def load_data(config: BenchConfig):
+    """The configured training data."""
     from ..data import load_dataset
 
-    dataset = load_dataset(config.data, config.downscale, progress=False)
+    return load_dataset(config.data, config.downscale, progress=False)
+
+
+def training_entries(rt, config: BenchConfig, with_torch: bool, notes, log) -> list[dict]:
+    """The ``training`` section, on the configured data."""
+    dataset = load_data(config)
     log(f"training on {dataset.name} {dataset.height}x{dataset.width}, "
         f"{config.training.seconds:g} s per model and backend")
     return training_comparison(rt, dataset, config.training, with_torch, notes)

@@ -1,0 +1,128 @@
+"""Where a training step's time goes: one step of each model, by stage.
+
+Each model (``clnerf.models.MODELS``) trains with its own settings
+(``TrainConfig.for_model``, as ``clnerf train`` would; a quick run makes the
+networks smaller) for ``warmup`` steps,
+so that the occupancy grid has settled and the rays per step have adapted;
+then ``steps`` more steps run back to back (no host wait between them) with
+every kernel's OpenCL profiling event recorded. A stage is one kernel file
+(``kernels/<stage>.cl``): its device time is the sum of its events' ``end -
+start``. Per step:
+
+- ``wall_ms``: host wall time of a step (steps are enqueued back to back and
+  the queue is waited for once at the end);
+- ``kernel_ms``: summed device time of its kernels; ``idle_ms = wall_ms -
+  kernel_ms``: what the device spends waiting for the host (enqueueing,
+  host reads such as the sample total, Python between launches). On this
+  in-order queue kernels never overlap, so the two add up to the wall time.
+
+Rates, where a stage has a work model: ``mlp`` counts flops (2 per
+multiply-add; a backward counts twice its forward: dW and dx), against the
+float32 FMA ceiling; ``encoding_hash`` counts the table values it gathers
+(forward) and scatters (backward), against the copy ceiling.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from ..models import MODELS
+from ..run.loop import scene_bounds
+from ..run.step import TrainConfig, Trainer
+from ..stages.encoding_hash import HashEncoding
+from ..stages.mlp import MLP
+
+
+@dataclasses.dataclass
+class StepPlan:
+    """How many steps settle each model and how many are recorded."""
+
+    warmup: int  # unrecorded steps first (grid updates, batch adaptation, compiles)
+    steps: int  # recorded steps
+    model_overrides: dict = dataclasses.field(default_factory=dict)  # name -> model config
+    models: tuple = tuple(MODELS)  # the models broken down
+
+
+def _parts(field, kind) -> list:
+    """The field's parts of a class (its MLPs, its hash encodings)."""
+    return [part for part in vars(field).values() if isinstance(part, kind)]
+
+
+def work_per_sample(field, itemsize: int) -> dict:
+    """stage -> (metric, work of one network sample through forward and
+    backward): mlp flops, encoding_hash bytes of table values moved."""
+    work = {}
+    networks = _parts(field, MLP)
+    if networks:
+        forward = sum(2.0 * (i + s) * o for net in networks
+                      for i, s, o in net.config.layer_sizes())
+        work["mlp"] = ("gflops", 3.0 * forward)
+    encodings = _parts(field, HashEncoding)
+    if encodings:
+        values = sum(e.config.n_levels * 8 * e.config.n_features for e in encodings)
+        work["encoding_hash"] = ("gbps", 2.0 * values * itemsize)
+    return work
+
+
+def stage_of(kernel: str, kernel_files: dict) -> str:
+    """The stage (kernel file without .cl) a kernel name belongs to."""
+    return kernel_files.get(kernel, "?").removesuffix(".cl")
+
+
+def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
+    """One model's step by stage on ``rt`` (a ProfiledRuntime); see the module."""
+    config = TrainConfig.for_model(model, model_config=plan.model_overrides.get(model, {}))
+    trainer = Trainer(rt, dataset.train, scene_bounds(dataset, config), dataset.background,
+                      config)
+    for _ in range(plan.warmup):
+        trainer.step()
+    rt.finish()
+    samples_before = trainer.samples_seen
+    start = time.perf_counter()
+    with rt.recording() as events:
+        for _ in range(plan.steps):
+            trainer.step()
+        rt.finish()
+    wall = time.perf_counter() - start
+    samples = (trainer.samples_seen - samples_before) / plan.steps
+    seconds: dict[str, float] = defaultdict(float)
+    launches: dict[str, int] = defaultdict(int)
+    kernels: dict[str, set] = defaultdict(set)
+    for event, kernel in zip(events, events.kernels):
+        stage = stage_of(kernel, rt.kernel_files)
+        seconds[stage] += (event.profile.end - event.profile.start) * 1e-9 / plan.steps
+        launches[stage] += 1
+        kernels[stage].add(kernel)
+    kernel_s, wall_s = sum(seconds.values()), wall / plan.steps
+    work = work_per_sample(trainer.field, np.dtype(config.dtype).itemsize)
+    ceiling = {"gflops": ceilings.peak_gflops.get(config.dtype), "gbps": ceilings.copy_gbps}
+    stages = []
+    for stage in sorted(seconds, key=seconds.get, reverse=True):
+        entry = {"stage": stage, "ms": 1e3 * seconds[stage], "share": seconds[stage] / wall_s,
+                 "launches": launches[stage] / plan.steps, "kernels": sorted(kernels[stage])}
+        if stage in work:
+            metric, per_sample = work[stage]
+            rate = per_sample * samples / seconds[stage] * 1e-9
+            entry.update(metric=metric, rate=rate,
+                         fraction_of_ceiling=rate / ceiling[metric] if ceiling[metric] else None)
+        stages.append(entry)
+    return {"model": model, "dataset": dataset.name, "height": dataset.height,
+            "width": dataset.width, "dtype": config.dtype, "warmup_steps": plan.warmup,
+            "steps": plan.steps, "rays_per_step": trainer.batch_rays,
+            "samples_per_step": samples, "samples_per_s": samples / wall_s,
+            "wall_ms": 1e3 * wall_s, "kernel_ms": 1e3 * kernel_s,
+            "idle_ms": 1e3 * (wall_s - kernel_s), "stages": stages}
+
+
+def step_entries(rt, dataset, plan: StepPlan, ceilings, log=lambda message: None) -> list:
+    """The ``step`` section: every planned model broken down."""
+    entries = []
+    for model in plan.models:
+        log(f"step of {model} on {dataset.name} {dataset.height}x{dataset.width}: "
+            f"{plan.warmup} steps, then {plan.steps} recorded")
+        entries.append(break_down(rt, dataset, model, plan, ceilings))
+    return entries
