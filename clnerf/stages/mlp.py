@@ -44,9 +44,18 @@ ACTIVATIONS = {"none": 0, "relu": 1, "sigmoid": 2}  # ACT_* in kernels/mlp.cl
 
 # Register blocks (build-time defines of kernels/mlp.cl): a work-item keeps
 # FWD_OUTPUTS x FWD_BLOCKS (forward: outputs x sample blocks), DX_INPUTS x
-# DX_BLOCKS (dx) or DW_OUTPUTS x DW_INPUTS (dW tile) real16 accumulators.
-REGISTER_BLOCKS = dict(FWD_OUTPUTS=8, FWD_BLOCKS=2, DX_INPUTS=8, DX_BLOCKS=2,
-                       DW_OUTPUTS=4, DW_INPUTS=4)
+# DX_BLOCKS (dx) or DW_OUTPUTS x DW_INPUTS (dW tile) real16 accumulators,
+# which must stay in vector registers. With 512-bit vectors (AVX-512: 32
+# registers, a float real16 in one) the wide blocks (16 accumulators) ran
+# best; with 256-bit vectors (AVX2: 16 registers, a float real16 in two)
+# they spill, and the narrow blocks (4 accumulators, 8 registers) ran ngp's
+# fused networks 1.8x and 256-wide layers 2.2x faster (AMD EPYC with AVX2,
+# PoCL 3.0; (2..8) x (1..2) blocks measured). See register_blocks.
+WIDE_REGISTER_BLOCKS = dict(FWD_OUTPUTS=8, FWD_BLOCKS=2, DX_INPUTS=8, DX_BLOCKS=2,
+                            DW_OUTPUTS=4, DW_INPUTS=4)
+NARROW_REGISTER_BLOCKS = dict(FWD_OUTPUTS=4, FWD_BLOCKS=1, DX_INPUTS=4, DX_BLOCKS=1,
+                              DW_OUTPUTS=2, DW_INPUTS=2)
+WIDE_VECTOR_BITS = 512
 
 # Fixed local sizes (on PoCL a new local size costs a compile).
 FORWARD_LOCAL = (1, 16)
@@ -69,6 +78,17 @@ FUSED_MAX_CHUNK_BLOCKS = 32
 
 def _ceil_div(a: int, b: int) -> int:
     return -(-a // b)
+
+
+def register_blocks(device, dtype) -> dict:
+    """The register blocks (defines) for ``device``'s native vectors of
+    ``dtype``: wide where one holds WIDE_VECTOR_BITS, else narrow (AVX2,
+    float64 on AVX2, GPUs and simulators, whose native width is 1)."""
+    dtype = np.dtype(dtype)
+    lanes = (device.native_vector_width_double if dtype == np.float64
+             else device.native_vector_width_float)
+    wide = lanes * dtype.itemsize * 8 >= WIDE_VECTOR_BITS
+    return dict(WIDE_REGISTER_BLOCKS if wide else NARROW_REGISTER_BLOCKS)
 
 
 def partial_rows(rt, dtype, chunks: int, size: int):
@@ -126,8 +146,8 @@ class DenseLayer(Stage):
                              f"use one of {sorted(ACTIVATIONS)}")
         if n_in < 1 or n_out < 1 or n_skip < 0:
             raise ValueError(f"bad layer sizes n_in={n_in}, n_out={n_out}, n_skip={n_skip}")
-        super().__init__(rt, dtype, source, ACTIVATION=ACTIVATIONS[activation],
-                         **REGISTER_BLOCKS)
+        super().__init__(rt, dtype, source, ACTIVATION=ACTIVATIONS[activation])
+        self.defines.update(register_blocks(self.rt.device, self.dtype))
         self.n_in, self.n_out, self.n_skip = n_in, n_out, n_skip
         self.activation = activation
         self.defines["STAGE_VECTORS"] = self._stage_vectors()
@@ -184,8 +204,8 @@ class DenseLayer(Stage):
         nb = n_blocks(n)
         y = output(self.rt, out, (nb, self.n_out, BLOCK), self.dtype, "out")
         self.rt.launch(self._forward_kernel,
-                       (_ceil_div(self.n_out, REGISTER_BLOCKS["FWD_OUTPUTS"]),
-                        _ceil_div(nb, REGISTER_BLOCKS["FWD_BLOCKS"])), FORWARD_LOCAL,
+                       (_ceil_div(self.n_out, self.defines["FWD_OUTPUTS"]),
+                        _ceil_div(nb, self.defines["FWD_BLOCKS"])), FORWARD_LOCAL,
                        # x: real16 [NB][n_in]; x_skip: real16 [NB][n_skip]
                        x, self.n_in, x if x_skip is None else x_skip, self.n_skip,
                        # weight: real [n_out][n_in + n_skip]; bias: real [n_out]
@@ -347,8 +367,8 @@ class FusedMLPKernels(Stage):
                          LAYER_IN=listed(i + s for i, s, _ in sizes),
                          LAYER_OUT=listed(o for _, _, o in sizes),
                          LAYER_ACT=listed(ACTIVATIONS[a] for a in activations),
-                         MAX_WIDTH=config.max_width(),
-                         **REGISTER_BLOCKS)
+                         MAX_WIDTH=config.max_width())
+        self.defines.update(register_blocks(self.rt.device, self.dtype))
         rows = self.staged_rows(config)
         self.defines["STAGE_VECTORS"] = stage_vectors(self.rt, self.dtype, rows,
                                                       f"the fused MLP {config}")
@@ -481,7 +501,7 @@ class MLP:
         params = [a for pair in zip(self._padded(self.weights), self._padded(self.biases))
                   for a in pair]
         self.rt.launch(self.fused.forward,
-                       _ceil_div(nb, REGISTER_BLOCKS["FWD_BLOCKS"]), FUSED_FORWARD_LOCAL,
+                       _ceil_div(nb, self.fused.defines["FWD_BLOCKS"]), FUSED_FORWARD_LOCAL,
                        # x: real16 [NB][n_in]; extra: real16 [NB][n_extra]
                        x, x if extra is None else extra,
                        # w_l: real [n_out_l][n_in_l]; b_l: real [n_out_l], layers 0..3
