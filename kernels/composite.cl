@@ -29,7 +29,17 @@
  * of 69/4095 were off by ~1e-3 in tau, hence ~1e-3 relative in every T
  * behind them (tests/test_numerics_composite.py); compensated, tau carries
  * about one rounding whatever the number of samples.
+ *
+ * Weights come CHUNK samples at a time: a scalar sweep puts each sample's
+ * x_i and tau_i into the lanes of a chunk, one real16 exp and one expm1
+ * weigh the whole chunk, and a second scalar sweep adds the terms in sample
+ * order. A work-item per ray loops over a data-dependent number of samples,
+ * which PoCL's vectoriser (LLVM 14) cannot vectorise across rays: sample by
+ * sample it called a scalar exp and expm1 each time, ~4x slower. Unused
+ * lanes hold x = tau = 0 (weight 0, never read).
  */
+
+#define CHUNK 16
 
 /* Optical depths above this are opaque in any precision (exp(-1e4) is 0 even
  * in float64), so the clamp changes no result but keeps tau finite: an
@@ -91,14 +101,30 @@ __kernel void composite_forward(const int n_rays,
     const int end = start + packed_info[2 * r + 1];
 
     real tau_sum = 0, tau_comp = 0, c0 = 0, c1 = 0, c2 = 0, d = 0;
-    for (int i = start; i < end && !transmittance_negligible(tau_sum + tau_comp); ++i) {
-        const real x = optical_depth(sigma[i], t_end[i] - t_start[i]);
-        const real w = exp(-(tau_sum + tau_comp)) * -expm1(-x);
-        c0 += w * rgb[3 * i];
-        c1 += w * rgb[3 * i + 1];
-        c2 += w * rgb[3 * i + 2];
-        d += w * (real)0.5 * (t_start[i] + t_end[i]);
-        compensated_add(&tau_sum, &tau_comp, x);
+    bool stopped = false;
+    for (int first = start; first < end && !stopped; first += CHUNK) {
+        real x[CHUNK], tau[CHUNK], w[CHUNK];
+        int kept = 0; /* samples first .. first + kept - 1 are composited */
+        for (; kept < CHUNK && first + kept < end; ++kept) {
+            const int i = first + kept;
+            tau[kept] = tau_sum + tau_comp;
+            if (transmittance_negligible(tau[kept])) {
+                stopped = true;
+                break;
+            }
+            x[kept] = optical_depth(sigma[i], t_end[i] - t_start[i]);
+            compensated_add(&tau_sum, &tau_comp, x[kept]);
+        }
+        for (int l = kept; l < CHUNK; ++l)
+            x[l] = tau[l] = 0;
+        vstore16(exp(-vload16(0, tau)) * -expm1(-vload16(0, x)), 0, w);
+        for (int l = 0; l < kept; ++l) {
+            const int i = first + l;
+            c0 += w[l] * rgb[3 * i];
+            c1 += w[l] * rgb[3 * i + 1];
+            c2 += w[l] * rgb[3 * i + 2];
+            d += w[l] * (real)0.5 * (t_start[i] + t_end[i]);
+        }
     }
     const real tau = tau_sum + tau_comp;
     const real t_left = exp(-tau);
@@ -178,20 +204,30 @@ __kernel void composite_backward(const int n_rays,
     const real t_left = exp(-tau);
     const __global real *bg = background + r * bg_stride;
     real suffix = t_left * (dc0 * bg[0] + dc1 * bg[1] + dc2 * bg[2]);
-    for (int i = stop - 1; i >= start; --i) {
-        const real dt = t_end[i] - t_start[i];
-        const real x = optical_depth(sigma[i], dt);
-        const real tau_i = dsigma[i];
-        const real w = exp(-tau_i) * -expm1(-x);
-        const real t_next = exp(-(tau_i + x));
-        const real c0 = rgb[3 * i], c1 = rgb[3 * i + 1], c2 = rgb[3 * i + 2];
-        const real g = dc0 * c0 + dc1 * c1 + dc2 * c2 + dop
-                       + ddep * (real)0.5 * (t_start[i] + t_end[i]);
-        dsigma[i] = dt > (real)0 ? dt * (t_next * g - suffix) : (real)0;
-        drgb[3 * i] = w * dc0;
-        drgb[3 * i + 1] = w * dc1;
-        drgb[3 * i + 2] = w * dc2;
-        suffix += w * g;
+    /* the reverse sweep, CHUNK samples first .. last - 1 at a time */
+    for (int last = stop; last > start; last -= CHUNK) {
+        const int first = last - CHUNK > start ? last - CHUNK : start;
+        real x[CHUNK], tau[CHUNK], w[CHUNK], t_next[CHUNK];
+        for (int l = 0; l < CHUNK; ++l) {
+            const int i = first + l;
+            x[l] = i < last ? optical_depth(sigma[i], t_end[i] - t_start[i]) : (real)0;
+            tau[l] = i < last ? dsigma[i] : (real)0;
+        }
+        const real16 xv = vload16(0, x), tv = vload16(0, tau);
+        vstore16(exp(-tv) * -expm1(-xv), 0, w);
+        vstore16(exp(-(tv + xv)), 0, t_next);
+        for (int i = last - 1; i >= first; --i) {
+            const int l = i - first;
+            const real dt = t_end[i] - t_start[i];
+            const real c0 = rgb[3 * i], c1 = rgb[3 * i + 1], c2 = rgb[3 * i + 2];
+            const real g = dc0 * c0 + dc1 * c1 + dc2 * c2 + dop
+                           + ddep * (real)0.5 * (t_start[i] + t_end[i]);
+            dsigma[i] = dt > (real)0 ? dt * (t_next[l] * g - suffix) : (real)0;
+            drgb[3 * i] = w[l] * dc0;
+            drgb[3 * i + 1] = w[l] * dc1;
+            drgb[3 * i + 2] = w[l] * dc2;
+            suffix += w[l] * g;
+        }
     }
     if (dbg_out) {
         dbackground[3 * r] = t_left * dc0;

@@ -116,9 +116,10 @@ def test_float32_gradient_of_nearly_opaque_ray_keeps_its_precision(rng):
 
 
 @pytest.mark.parametrize("old,new", [
-    ("c1 += w * rgb[3 * i + 1];", "c1 += w * rgb[3 * i];"),  # wrong index
-    ("dt * (t_next * g - suffix)", "dt * (t_next * g)"),  # missing term
-    ("suffix += w * g;", "suffix += g;"),  # wrong suffix weight
+    ("c1 += w[l] * rgb[3 * i + 1];", "c1 += w[l] * rgb[3 * i];"),  # wrong index
+    ("dt * (t_next[l] * g - suffix)", "dt * (t_next[l] * g)"),  # missing term
+    ("suffix += w[l] * g;", "suffix += g;"),  # wrong suffix weight
+    ("tau[l] = i < last ? dsigma[i]", "tau[l] = i < last - 1 ? dsigma[i]"),  # chunk's lanes
 ])
 def test_broken_kernel_is_caught(rt, rng, old, new):
     broken = Composite(rt, "double", source=mutated_source("composite.cl", old, new))
@@ -210,8 +211,8 @@ def test_early_stop_error_is_within_its_bound(rt, dtype, rng):
 @pytest.mark.parametrize("old,new", [
     ("return tau > -log((real)TRANSMITTANCE_STOP);",
      "return tau > -log((real)TRANSMITTANCE_STOP) + 1;"),           # stops late
-    ("for (int i = stop - 1; i >= start; --i)",
-     "for (int i = end - 1; i >= start; --i)"),                     # backward ignores the stop
+    ("for (int last = stop; last > start; last -= CHUNK)",
+     "for (int last = end; last > start; last -= CHUNK)"),          # backward ignores the stop
 ])
 def test_broken_early_stop_is_caught(rt, rng, old, new):
     data = opaque_rays(rng, torch.float64)
