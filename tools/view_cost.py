@@ -3,7 +3,13 @@ the other, without the viewer and with ``--view`` and a headless Chromium
 page connected that drags the camera every few seconds (Debian's chromium
 and chromium-driver; tests/browser.py installs them as root).
 
-    python tools/view_cost.py [--steps N] [-- more clnerf train options]
+    python tools/view_cost.py [--steps N] [--browser-nice 19] [-- more clnerf train options]
+
+With ``--browser-nice``, every thread of the browser (its driver and all
+their descendants) runs at that niceness, so that on these shared cores the
+browser takes only the CPU time the run leaves idle, as a browser on
+another machine would: what remains of the cost is the viewer's own
+(rendering frames and sending them).
 
 Prints, for each run, the run's own samples/s (over the time of its steps)
 and its steps per wall-clock second between the first and the last logged
@@ -16,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import subprocess
 import sys
@@ -33,7 +40,37 @@ WIDTH, HEIGHT = 800, 600
 DRAG_EVERY_S = 5.0
 
 
-def train(out: Path, steps: int, extra: list[str], view: bool, chromium) -> dict:
+def descendants(root: int) -> set[int]:
+    """Process ids of root and everything below it (from /proc)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        try:
+            # field 4 of /proc/PID/stat is the parent, after the parenthesised name
+            parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (ValueError, OSError, IndexError):
+            continue
+    found, frontier = {root}, [root]
+    while frontier:
+        parent = frontier.pop()
+        children = [pid for pid, ppid in parents.items() if ppid == parent and pid not in found]
+        found.update(children)
+        frontier += children
+    return found
+
+
+def renice_tree(root: int, niceness: int):
+    """Set every thread of root's process tree to niceness (Linux: a
+    thread's niceness is its own, so each task is set)."""
+    for pid in descendants(root):
+        for task in Path(f"/proc/{pid}/task").glob("*"):
+            try:
+                os.setpriority(os.PRIO_PROCESS, int(task.name), niceness)
+            except (ProcessLookupError, PermissionError, ValueError):
+                pass
+
+
+def train(out: Path, steps: int, extra: list[str], view: bool, chromium,
+          browser_nice: int = 0) -> dict:
     argv = [sys.executable, "-m", "clnerf.cli", "train", "--out", str(out), "--steps",
             str(steps), "--quiet", "--force", *extra, *(["--view"] if view else [])]
     process = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -41,7 +78,7 @@ def train(out: Path, steps: int, extra: list[str], view: bool, chromium) -> dict
     stderr = []
     threading.Thread(target=lambda: stderr.extend(process.stderr), daemon=True).start()
     seen = {}  # training step -> wall clock when its row appeared
-    page, last_drag, direction = None, 0.0, 1
+    page, last_drag, direction, last_renice = None, 0.0, 1, 0.0
     while process.poll() is None:
         now = time.monotonic()
         for row in rows(out / "metrics.jsonl"):
@@ -53,6 +90,9 @@ def train(out: Path, steps: int, extra: list[str], view: bool, chromium) -> dict
             if url:
                 page = Page(*chromium, WIDTH, HEIGHT)
                 page.open(url)
+        if page is not None and browser_nice and now - last_renice > 1.0:
+            renice_tree(page.driver.service.process.pid, browser_nice)  # new threads too
+            last_renice = now
         if page is not None and now - last_drag > DRAG_EVERY_S:
             page.drag((WIDTH // 3, HEIGHT // 2), (direction * WIDTH // 6, 0))
             last_drag, direction = now, -direction
@@ -82,12 +122,14 @@ def rows(path: Path) -> list[dict]:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1500)
+    parser.add_argument("--browser-nice", type=int, default=0, metavar="N",
+                        help="run the browser at niceness N (19: only on idle CPU time)")
     parser.add_argument("extra", nargs="*", help="more clnerf train options (after --)")
     args = parser.parse_args()
     chromium = require_chromium()
     with tempfile.TemporaryDirectory() as folder:
         results = {name: train(Path(folder) / name, args.steps, args.extra, name == "viewed",
-                               chromium) for name in ("alone", "viewed")}
+                               chromium, args.browser_nice) for name in ("alone", "viewed")}
     for name, r in results.items():
         print(f"{name:7s} samples/s {r['samples_per_s']:>10,.0f}   wall steps/s "
               f"{r['wall_steps_per_s']:6.2f}   steps {r['step']}")

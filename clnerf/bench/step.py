@@ -2,8 +2,8 @@
 
 Each model (``clnerf.models.MODELS``) trains with its own settings
 (``TrainConfig.for_model``, as ``clnerf train`` would; a quick run makes the
-networks smaller) for ``warmup`` steps,
-so that the occupancy grid has settled and the rays per step have adapted;
+networks smaller) for ``warmup`` steps, so that its occupancy grid (if it has
+one) has settled and its rays per step have adapted;
 then ``steps`` more steps run back to back (no host wait between them) with
 every kernel's OpenCL profiling event recorded. A stage is one kernel file
 (``kernels/<stage>.cl``): its device time is the sum of its events' ``end -
@@ -37,11 +37,15 @@ from ..stages.encoding_hash import HashEncoding
 from ..stages.mlp import MLP
 
 
+COMPILE_STEPS = 3
+
+
 @dataclasses.dataclass
 class StepPlan:
     """How many steps settle each model and how many are recorded."""
 
-    warmup: int  # unrecorded steps first (grid updates, batch adaptation, compiles)
+    warmup: int  # unrecorded steps first: a model with an occupancy grid settles it and
+    # adapts its rays per step; one without needs only COMPILE_STEPS (its first launches compile)
     steps: int  # recorded steps
     model_overrides: dict = dataclasses.field(default_factory=dict)  # name -> model config
     models: tuple = tuple(MODELS)  # the models broken down
@@ -78,7 +82,8 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     config = TrainConfig.for_model(model, model_config=plan.model_overrides.get(model, {}))
     trainer = Trainer(rt, dataset.train, scene_bounds(dataset, config), dataset.background,
                       config)
-    for _ in range(plan.warmup):
+    warmup = plan.warmup if trainer.grid is not None else min(plan.warmup, COMPILE_STEPS)
+    for _ in range(warmup):
         trainer.step()
     rt.finish()
     samples_before = trainer.samples_seen
@@ -111,7 +116,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
                          fraction_of_ceiling=rate / ceiling[metric] if ceiling[metric] else None)
         stages.append(entry)
     return {"model": model, "dataset": dataset.name, "height": dataset.height,
-            "width": dataset.width, "dtype": config.dtype, "warmup_steps": plan.warmup,
+            "width": dataset.width, "dtype": config.dtype, "warmup_steps": warmup,
             "steps": plan.steps, "rays_per_step": trainer.batch_rays,
             "samples_per_step": samples, "samples_per_s": samples / wall_s,
             "wall_ms": 1e3 * wall_s, "kernel_ms": 1e3 * kernel_s,
@@ -123,6 +128,6 @@ def step_entries(rt, dataset, plan: StepPlan, ceilings, log=lambda message: None
     entries = []
     for model in plan.models:
         log(f"step of {model} on {dataset.name} {dataset.height}x{dataset.width}: "
-            f"{plan.warmup} steps, then {plan.steps} recorded")
+            f"up to {plan.warmup} steps, then {plan.steps} recorded")
         entries.append(break_down(rt, dataset, model, plan, ceilings))
     return entries
