@@ -40,12 +40,14 @@ try:
     from clnerf.run.step import TrainConfig
 except ImportError:  # revisions before clnerf.run
     from clnerf.trainer import TrainConfig
-arrays, data, down, seconds, every_s = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5])
+arrays, data, down = sys.argv[1], sys.argv[2], int(sys.argv[3])
+seconds, every_s = float(sys.argv[4]), float(sys.argv[5])
 marks = sorted(float(m) for m in sys.argv[6].split(","))
 a = np.load(arrays)
 dataset = load_dataset(data, down, progress=False)
+names = [f"v{i}" for i in range(len(a["images"]))]
 train = dataclasses.replace(dataset.train, images=a["images"], alpha=None, poses=a["poses"],
-                            intrinsics=a["intrinsics"], names=[f"v{i}" for i in range(len(a["images"]))])
+                            intrinsics=a["intrinsics"], names=names)
 backend = OpenCLBackend(get_runtime(), dataclasses.replace(dataset, train=train),
                         TrainConfig.for_model("ngp"))
 h, w = a["test_images"].shape[1:3]

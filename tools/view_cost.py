@@ -46,7 +46,8 @@ def descendants(root: int) -> set[int]:
     for entry in Path("/proc").iterdir():
         try:
             # field 4 of /proc/PID/stat is the parent, after the parenthesised name
-            parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            parents[int(entry.name)] = int(fields[1])
         except (ValueError, OSError, IndexError):
             continue
     found, frontier = {root}, [root]
