@@ -462,7 +462,8 @@ def test_resume_with_transforms_for_other_images_is_a_data_error(trained_with_ap
 def trained_with_grid(tmp_path_factory) -> Path:
     """checkpoint.npz of a short run of model ngp (with an occupancy grid)."""
     out = tmp_path_factory.mktemp("trained_ngp")
-    assert main(["train", "--out", str(out), "--steps", "2", "--model", "ngp", "--quiet"]) == 0
+    assert main(["train", "--out", str(out), "--steps", "2", "--model", "ngp", "--quiet",
+                 "--eval-views", "13"]) == 0  # one view of 13 evaluated: faster, same checkpoint
     return out / "checkpoint.npz"
 
 

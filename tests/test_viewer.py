@@ -147,7 +147,9 @@ def test_viewing_between_steps_leaves_training_bit_for_bit_as_it_was(tmp_path, m
 
     monkeypatch.setattr(viewer_module, "TrainingView", WatchedTrainingView)
     monkeypatch.setattr(viewer_module, "TRAINING_SHARE", None)
-    argv = ["train", "--steps", "12", "--model", "ngp", "--batch-rays", "512", "--quiet"]
+    # one held-out view in the final evaluation (of 13: the runs' end is not the point)
+    argv = ["train", "--steps", "12", "--model", "ngp", "--batch-rays", "512", "--quiet",
+            "--eval-views", "13"]
     assert main([*argv, "--out", str(tmp_path / "plain")]) == 0
     assert main([*argv, "--out", str(tmp_path / "viewed"), "--view"]) == 0
     frames = clients[0].scene.frames

@@ -51,7 +51,9 @@ def chromium():
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     out = tmp_path_factory.mktemp("viewer") / "run"
-    assert main(["train", "--out", str(out), "--steps", str(STEPS), "--quiet"]) == 0
+    # the final evaluation scores one view of the 13 (the frames are what is tested)
+    assert main(["train", "--out", str(out), "--steps", str(STEPS), "--quiet",
+                 "--eval-views", "13"]) == 0
     return out
 
 
@@ -169,7 +171,7 @@ def test_browser_view_matches_offline_render_and_follows_the_mouse(chromium, tra
 def test_browser_training_page_and_broken_connections_leave_the_run_alone(chromium, tmp_path):
     out = tmp_path / "run"
     training = clnerf("train", "--out", out, "--minutes", "10", "--checkpoint-every", "2",
-                      "--view", "--quiet")
+                      "--eval-views", "13", "--view", "--quiet")
     log = Lines(training.stderr)
     pages = []
     try:
