@@ -441,6 +441,21 @@ class Runtime:
             return self.empty(array.shape, array.dtype)
         return cla.to_device(self.queue, array)
 
+    def read_later(self, array: cla.Array) -> "PendingRead":
+        """Enqueue a copy of ``array`` to the host without waiting for it
+        (a non-blocking clEnqueueReadBuffer, the queue flushed so that the
+        device reaches it on its own); :meth:`PendingRead.result` waits for
+        that copy only, not for what is enqueued after it."""
+        host = np.empty(array.shape, array.dtype)
+        event = cl.enqueue_copy(self.queue, host, array.base_data, src_offset=array.offset,
+                                is_blocking=False)
+        self.queue.flush()
+        return PendingRead(event, host)
+
+    def flush(self):
+        """Hand what is enqueued to the device without waiting for it."""
+        self.queue.flush()
+
     def finish(self):
         self.queue.finish()
 
@@ -460,6 +475,19 @@ class Runtime:
             "fp64": has_fp64(d),
             "global_mem_bytes": d.global_mem_size,
         }
+
+
+class PendingRead:
+    """A host copy of a device array on its way (:meth:`Runtime.read_later`)."""
+
+    def __init__(self, event: cl.Event, host: np.ndarray):
+        self.event, self.host = event, host
+
+    def result(self) -> np.ndarray:
+        """The host copy (waits for the copy, and so for the commands enqueued
+        before it)."""
+        self.event.wait()
+        return self.host
 
 
 _DEFAULT: dict = {}

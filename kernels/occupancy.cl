@@ -15,8 +15,9 @@
  *   occupancy_blocks        the coarse level: bit b = any bit of block b.
  * The reductions run with local size REDUCE_GROUP (a build define).
  *
- * Cell c of an update at step s draws Philox4x32-10 keyed by the seed at
- * counter (c, 0, s, stream): word x picks it, words y, z, w jitter its point.
+ * Cell c of update u (the grid's u-th, from 0) draws Philox4x32-10 keyed by
+ * the seed at counter (c, 0, u, stream): word x picks it, words y, z, w
+ * jitter its point.
  */
 
 /* The coordinates (i, j, k) of flat cell c = (i G + j) G + k. */
@@ -37,14 +38,14 @@ inline real3 to_real3(int3 v)
  * bitfield: uint [ceil(G^3 / 32)]; selection: int32 [G^3, 2] (start, count),
  * count written. */
 __kernel void occupancy_select(const int n_cells, const int all, const real fraction,
-                               const uint2 key, const uint step,
+                               const uint2 key, const uint update,
                                __global const uint* bitfield,
                                __global int* selection)
 {
     const int c = get_global_id(0);
     if (c >= n_cells)
         return;
-    const uint4 bits = philox4x32_10((uint4)(c, 0, step, PHILOX_STREAM_OCCUPANCY), key);
+    const uint4 bits = philox4x32_10((uint4)(c, 0, update, PHILOX_STREAM_OCCUPANCY), key);
     const bool picked = all || occupancy_bit(bitfield, c)
                         || philox_uniform(bits.x) < fraction;
     selection[2 * c + 1] = picked;
@@ -70,7 +71,7 @@ __kernel void occupancy_compact(const int n_cells, __global const int* selection
  * cells: int32 [>= first + n]; positions: real [NB, 3, 16], NB 16 = n_padded. */
 __kernel void occupancy_cell_points(const int first, const int n, const int n_padded,
                                     const int resolution, const real cell_width,
-                                    const uint2 key, const uint step,
+                                    const uint2 key, const uint update,
                                     __global const int* cells,
                                     __global real* positions)
 {
@@ -80,7 +81,7 @@ __kernel void occupancy_cell_points(const int first, const int n, const int n_pa
     real3 x = 0;
     if (j < n) {
         const uint c = cells[first + j];
-        const uint4 bits = philox4x32_10((uint4)(c, 0, step, PHILOX_STREAM_OCCUPANCY), key);
+        const uint4 bits = philox4x32_10((uint4)(c, 0, update, PHILOX_STREAM_OCCUPANCY), key);
         const real3 u = (real3)(philox_uniform(bits.y), philox_uniform(bits.z),
                                 philox_uniform(bits.w));
         x = (to_real3(cell_coords(c, resolution)) + u) * cell_width - 1;

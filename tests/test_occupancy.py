@@ -62,9 +62,9 @@ def expected_blocks(occupied, resolution):
 # -- the grid update ---------------------------------------------------------------
 
 
-def cell_draws(n_cells, seed, step):
-    """Philox words [G^3, 4] of every cell of an update (occupancy.cl's counter)."""
-    counter = ref.philox_counter(torch.arange(n_cells), 0, step, PHILOX_STREAM_OCCUPANCY)
+def cell_draws(n_cells, seed, update):
+    """Philox words [G^3, 4] of every cell of update ``update`` (occupancy.cl's counter)."""
+    counter = ref.philox_counter(torch.arange(n_cells), 0, update, PHILOX_STREAM_OCCUPANCY)
     return ref.philox4x32_10(counter, ref.philox_key(seed)).numpy()
 
 
@@ -77,9 +77,9 @@ class ReferenceGrid:
         self.occupied = np.ones(grid.n_cells, bool)
         self.updates = 0
 
-    def update(self, sigma, step):
+    def update(self, sigma):
         g, real, n = self.g, self.real, self.g.n_cells
-        bits = cell_draws(n, g.seed, step)
+        bits = cell_draws(n, g.seed, self.updates)
         uniform = ref.philox_uniform(torch.from_numpy(bits)).numpy().astype(g.dtype)
         picked = (self.updates < g.warmup_updates) | self.occupied | (
             uniform[:, 0] < real(g.fraction))
@@ -115,10 +115,10 @@ def test_updates_match_reference(rt, dtype, resolution, scale):
 
     grid = OccupancyGrid(rt, dtype, CUBE, resolution, warmup_updates=2, chunk=100, seed=7)
     field, want = HostField(rt, dtype, sigma), ReferenceGrid(grid)
-    for step in (0, 16, 32, 48, 64):
+    for _ in range(5):
         evaluated = field.evaluated
-        picked = want.update(sigma, step)
-        grid.update(field, step)
+        picked = want.update(sigma)
+        grid.update(field)
         assert field.evaluated - evaluated == picked
         assert_grid_matches(grid, want, dtype)
     assert picked < grid.n_cells  # the later updates were partial
@@ -136,7 +136,7 @@ def test_bitfield_packs_cells_in_order(rt):
         i, j, k = np.floor((x + 1) * resolution / 2).astype(int).T
         return np.where(((i * resolution + j) * resolution + k) % 3 == 0, 100.0, 0.0)
 
-    grid.update(HostField(rt, np.float64, every_third_cell), step=0)
+    grid.update(HostField(rt, np.float64, every_third_cell))
     occupied = np.arange(grid.n_cells) % 3 == 0
     np.testing.assert_array_equal(grid.bitfield.get(), expected_words(occupied))
     assert grid.occupied_fraction() == occupied.mean()
@@ -166,8 +166,8 @@ def test_grid_of_a_sphere_holds_its_cells(rt, dtype):
     resolution, radius = 32, 0.6
     grid = OccupancyGrid(rt, dtype, CUBE, resolution, warmup_updates=1)
     field = HostField(rt, dtype, lambda x: np.where((x**2).sum(1) < radius**2, 100.0, 0.0))
-    for step in range(3):
-        grid.update(field, step)
+    for _ in range(3):
+        grid.update(field)
     # per cell: distances from the centre of its nearest and farthest points
     edges = np.linspace(-1, 1, resolution + 1)
     lo, hi = edges[:-1], edges[1:]
@@ -377,7 +377,7 @@ def test_marched_rendering_converges_to_stratified(rt):
     for steps_per_diagonal in (128, 512, 2048):
         grid = OccupancyGrid(rt, dtype, CUBE, 48, step_size=3 * 3**0.5 / steps_per_diagonal,
                              opacity_threshold=1e-9, warmup_updates=1)
-        grid.update(field, step=0)
+        grid.update(field)
         renderer = Renderer(rt, dtype, field, bounds, 16, grid=grid)
         got, _ = render(rt, renderer, origins, directions, background)
         errors.append(np.abs(got - want).max())
@@ -414,7 +414,7 @@ def test_training_through_the_grid_reduces_the_loss(rt):
     losses = []
     for step in range(40):
         if step % 8 == 0:
-            grid.update(trainer.field, step)
+            grid.update(trainer.field)
         trainer.step()
         losses.append(trainer.last_loss()[0])
     assert np.isfinite(losses).all()
@@ -454,9 +454,9 @@ def grid_update_matches(rt, source, rng) -> bool:
         return 0.02 * blob(x)  # the mean sets the threshold
 
     field, want = HostField(rt, np.float64, sigma), ReferenceGrid(grid)
-    for step in (0, 1, 2):
-        want.update(sigma, step)
-        grid.update(field, step)
+    for _ in range(3):
+        want.update(sigma)
+        grid.update(field)
     got = unpack_bits(grid.bitfield.get(), grid.n_cells)
     return (np.allclose(grid.density.get(), want.density, rtol=1e-12, atol=0)
             and np.array_equal(got, want.occupied))

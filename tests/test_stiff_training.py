@@ -99,7 +99,7 @@ def assert_good_checkpoint_kept(tmp_path, good):
 
 def test_divergence_names_the_stage_and_keeps_the_last_checkpoint(rt, tmp_path):
     run, good = poisoned_run(rt, tmp_path, parameter=5)  # the output layer's bias
-    with pytest.raises(NumericalError, match="step 6.*parameter 5 \\(before the step\\)"):
+    with pytest.raises(NumericalError, match="by step 10.*parameter 5 \\(before the step\\)"):
         run.train(RunOptions(steps=10, progress=False))
     assert_good_checkpoint_kept(tmp_path, good)
 

@@ -4,7 +4,8 @@ Each clnerf model (``clnerf.models.MODELS``) is trained on the device with
 :class:`clnerf.run.step.Trainer`, and, where :mod:`clnerf.bench.torch_models`
 has one, its torch version with the same recipe on the same data, in the
 same run, for the same wall time. Only the steps count as training time
-(each step waits for its result, as ``clnerf train`` does); held-out PSNR is
+(each step waits for its result, torch's and clnerf's alike; ``clnerf
+train`` waits only when it logs, so it runs a little faster); held-out PSNR is
 measured at 0 s and on a geometric schedule of training seconds, and at the
 end, by rendering the first ``eval_views`` held-out views with midpoint
 samples.

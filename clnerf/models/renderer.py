@@ -11,21 +11,29 @@ network runs over the sampler's whole capacity (R * n_samples slots), slots
 past the packed total hold zero positions and are never composited. With a
 grid, the number of samples varies with the scene, so the renderer reads the
 packed total S back once per batch (one int) and runs the network over S
-rounded up to a multiple of 16.
+rounded up to a multiple of 16. The copy is enqueued, without waiting, as
+the batch is marched (:meth:`Renderer.march`); a trainer marches each
+step's rays during the step before, so the total it waits for was made
+before the work it leaves queued, and the device never runs dry.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..data.lens import PINHOLE
+from ..runtime import PendingRead
 from ..stages.appearance import Appearance, held_out_transform
 from ..stages.blocked import BLOCK, n_blocks
 from ..stages.composite import Composite
 from ..stages.rays import Rays
 from ..stages.sampling import PackedSamples, Sampler
+
+
+GROW_AT = 0.75  # a marched batch filling more of its sample slots doubles the next ones
 
 
 @dataclass(frozen=True)
@@ -62,7 +70,8 @@ class Renderer:
     in the grid's occupied cells (:meth:`Sampler.march`), at most
     ``max_samples`` per ray; the sample buffers start at ``n_samples`` slots
     per ray and double whenever a batch fills them (that batch is marched
-    again), so no batch loses samples to the capacity.
+    again), so no batch loses samples to the capacity, or fills more than
+    GROW_AT of them (for the batches after it).
 
     ``transmittance_stop`` (e.g. 1e-4) builds the compositing with early ray
     termination (see :mod:`clnerf.stages.composite` for its error bound); None
@@ -92,7 +101,9 @@ class Renderer:
         self.n_evaluated = 0  # samples the field ran over in the last forward
         self.samples_rendered = 0  # ... and in all forwards so far
         self._held_out = None  # real [1, 12], the held-out colour transform, or None
-        self._n_rays = -1
+        self._slots = [None, None]  # the BatchBuffers of each march slot
+        self._slots_per_ray = float(n_samples)  # sample slots per ray of the next march
+        self._points = None  # the field's inputs (see _network_buffers)
 
     def set_held_out_transform(self, transforms):
         """Render with the mean of the colour transforms of the training
@@ -102,92 +113,120 @@ class Renderer:
         if self._held_out is None:
             self.appearance = Appearance(self.rt, self.dtype)
             self._held_out = self.rt.to_device(mean)
-            self._n_rays = -1  # the next forward allocates the transform's buffers
+            self._slots = [None, None]  # the next march allocates the transform's buffers
         else:
             self._held_out.set(mean)
 
-    def _ray_buffers(self, n_rays: int):
-        """Per-ray buffers, and sample buffers of n_samples slots per ray."""
-        empty = self.rt.empty
-        self._bounds = (empty(n_rays, self.dtype), empty(n_rays, self.dtype))
-        self._outputs = (empty((n_rays, 3), self.dtype), empty(n_rays, self.dtype),
-                         empty(n_rays, self.dtype))
-        # unused output gradients: real [R]
-        self._no_grad = self.rt.zeros(n_rays, self.dtype)
-        if self._held_out is not None:
-            # the held-out transform's row for every ray: int32 [R] zeros;
-            # the transformed colours: real [R, 3]
-            self._held_out_rows = self.rt.zeros(n_rays, np.int32)
-            self._shown = empty((n_rays, 3), self.dtype)
-        self._n_rays = n_rays
-        self._sample_buffers(n_rays * self.n_samples)
+    def march(self, origins, directions, seed: int = 0, step: int = 0, jitter: bool = False,
+              slot: int = 0) -> "RayBatch":
+        """Clip and sample R rays into the buffers of ``slot`` (0 or 1); with
+        a grid, the packed total S then starts on its way to the host
+        (:meth:`Runtime.read_later`). Returns at once: :meth:`render` renders
+        the batch. A trainer marches the next step's rays into the other
+        slot while the current step's are rendered, so the total it waits
+        for was made before the work it leaves queued.
 
-    def _sample_buffers(self, capacity: int):
-        """Buffers of C = capacity sample slots."""
-        empty = self.rt.empty
-        self._samples = PackedSamples.empty(self.rt, self._n_rays, capacity, self.dtype)
-        # positions, directions: real [NB, 3, 16], NB = ceil(C / 16)
-        points = (n_blocks(capacity), 3, BLOCK)
-        self._points = (empty(points, self.dtype), empty(points, self.dtype))
-        # dsigma: real [C]; drgb: real [C, 3]
-        self._dsigma, self._drgb = empty(capacity, self.dtype), empty((capacity, 3), self.dtype)
-        self._capacity = capacity
+        origins, directions: real [R, 3] (unit directions, world units);
+        seed, step: key of the sample jitter (training); jitter False
+        samples the midpoints of n_samples equal strata, or marches from
+        t_near with a grid.
+        """
+        n_rays = origins.shape[0]
+        buffers = self._slots[slot]
+        capacity = n_rays * self.n_samples
+        if self.grid is not None:
+            capacity = min(n_rays * self.max_samples, math.ceil(n_rays * self._slots_per_ray))
+        if buffers is None or buffers.n_rays != n_rays:
+            buffers = self._slots[slot] = BatchBuffers(
+                self.rt, self.dtype, n_rays, capacity, self._held_out is not None)
+        elif buffers.capacity < capacity:
+            buffers.grow(capacity)
+        b = self.bounds
+        self.rays.clip_to_box(origins, directions, b.clip_box, b.near, b.far, out=buffers.bounds)
+        batch = RayBatch(origins, directions, seed, step, jitter, buffers)
+        if self.grid is None:
+            self.sampler.stratified(*buffers.bounds, self.n_samples, seed, step, jitter,
+                                    out=buffers.samples)
+        else:
+            self._march(batch)
+        return batch
+
+    def _march(self, batch: "RayBatch"):
+        s = batch.buffers
+        self.sampler.march(batch.origins, batch.directions, *s.bounds, self.grid,
+                           self.grid.step_size, self.max_samples, batch.seed, batch.step,
+                           batch.jitter, out=s.samples)
+        batch.total = self.rt.read_later(s.samples.total)
+
+    def evaluated_slots(self, batch: "RayBatch") -> int:
+        """The slots the network runs over for ``batch``: the whole capacity
+        R * n_samples (stratified: nothing is read), or the marched total S
+        rounded up to a multiple of 16 (waits for the copy :meth:`march`
+        enqueued). A batch that filled its buffers doubles them and is
+        marched again (that waits for the queue); one that fills more than
+        GROW_AT of them doubles the room of the batches marched after it,
+        so that a growing scene seldom makes a batch wait for that."""
+        s = batch.buffers
+        if batch.total is None:
+            return s.capacity
+        most = s.n_rays * self.max_samples  # no batch needs more
+        while batch.slots is None:
+            total = int(batch.total.result()[0])
+            if total > GROW_AT * s.capacity:  # the batches to come get twice the room
+                self._slots_per_ray = max(self._slots_per_ray, 2 * s.capacity / s.n_rays)
+            if total < s.capacity or s.capacity >= most:
+                batch.slots = min(s.capacity, max(BLOCK, -(-total // BLOCK) * BLOCK))
+            else:
+                s.grow(min(2 * s.capacity, most))
+                self._march(batch)
+        return batch.slots
 
     def forward(self, origins, directions, background, seed: int = 0, step: int = 0,
                 jitter: bool = False):
-        """Colour, opacity and depth of R rays.
+        """Colour, opacity and depth of R rays: :meth:`march`, then :meth:`render`.
 
         Args:
             origins, directions: real [R, 3] (unit directions, world units).
             background: real [3] or [R, 3].
-            seed, step: key of the sample jitter (training); jitter False
-                samples the midpoints of n_samples equal strata, or marches
-                from t_near with a grid.
+            seed, step, jitter: as for :meth:`march`.
         Returns:
             (color real [R, 3], opacity real [R], depth real [R]), owned by
             the renderer (overwritten by the next forward); the colour with
             the held-out transform applied, when the renderer has one.
         """
-        n_rays = origins.shape[0]
-        if n_rays != self._n_rays:
-            self._ray_buffers(n_rays)
-        b = self.bounds
-        t_near, t_far = self.rays.clip_to_box(origins, directions, b.clip_box, b.near, b.far,
-                                              out=self._bounds)
-        if self.grid is None:
-            samples = self.sampler.stratified(t_near, t_far, self.n_samples, seed, step, jitter,
-                                              out=self._samples)
-            n = self._capacity
-        else:
-            samples, n = self._march(origins, directions, t_near, t_far, seed, step, jitter)
+        return self.render(self.march(origins, directions, seed, step, jitter), background)
+
+    def render(self, batch: "RayBatch", background):
+        """Colour, opacity and depth of a marched batch (see :meth:`forward`):
+        midpoints, field, compositing over :meth:`evaluated_slots` slots."""
+        n = self.evaluated_slots(batch)
+        s = batch.buffers
+        if self._points is None or self._points[0].shape[0] < n_blocks(s.capacity):
+            self._network_buffers(s.capacity)
         blocks = n_blocks(n)
         positions, sample_directions = self.sampler.points(
-            samples.first(n), origins, directions, b.aabb,
+            s.samples.first(n), batch.origins, batch.directions, self.bounds.aabb,
             out=(self._points[0][:blocks], self._points[1][:blocks]))
         sigma, rgb = self.field.forward(positions, sample_directions, n)
         self.n_evaluated = n
         self.samples_rendered += n
-        self._saved = (sigma, rgb, samples.t_starts, samples.t_ends, samples.packed_info,
+        self._rendered = s
+        self._saved = (sigma, rgb, s.samples.t_starts, s.samples.t_ends, s.samples.packed_info,
                        background)
-        color, opacity, depth = self.composite.forward(*self._saved, out=self._outputs)
+        color, opacity, depth = self.composite.forward(*self._saved, out=s.outputs)
         if self._held_out is not None:
-            color = self.appearance.forward(self._held_out, color, self._held_out_rows,
-                                            out=self._shown)
+            color = self.appearance.forward(self._held_out, color, s.held_out_rows,
+                                            out=s.shown)
         return color, opacity, depth
 
-    def _march(self, origins, directions, t_near, t_far, seed, step, jitter):
-        """Marched samples of the batch and the number of slots the network
-        runs over: the total S (read back) rounded up to a multiple of 16.
-        A batch that fills the buffers doubles them and is marched again."""
-        while True:
-            samples = self.sampler.march(origins, directions, t_near, t_far, self.grid,
-                                         self.grid.step_size, self.max_samples, seed, step,
-                                         jitter, out=self._samples)
-            total = int(samples.total.get()[0])  # the batch's one host read
-            most = self._n_rays * self.max_samples  # no batch needs more
-            if total < self._capacity or self._capacity >= most:
-                return samples, min(self._capacity, max(BLOCK, -(-total // BLOCK) * BLOCK))
-            self._sample_buffers(min(2 * self._capacity, most))
+    def _network_buffers(self, capacity: int):
+        """The field's inputs and output gradients for C = capacity slots."""
+        empty = self.rt.empty
+        # positions, directions: real [NB, 3, 16], NB = ceil(C / 16)
+        points = (n_blocks(capacity), 3, BLOCK)
+        self._points = (empty(points, self.dtype), empty(points, self.dtype))
+        # dsigma: real [C]; drgb: real [C, 3]
+        self._dsigma, self._drgb = empty(capacity, self.dtype), empty((capacity, 3), self.dtype)
 
     def stage_outputs(self) -> list:
         """(name, buffer) of what the last forward made, in the order it made
@@ -196,7 +235,7 @@ class Renderer:
         sigma, rgb = self._saved[:2]
         return [("sample positions (sampling)", self._points[0][:n_blocks(n)]),
                 ("field density sigma", sigma), ("field colour rgb", rgb),
-                ("rendered colour (compositing)", self._outputs[0])]
+                ("rendered colour (compositing)", self._rendered.outputs[0])]
 
     def backward(self, dcolor):
         """Field parameter gradients from dcolor real [R, 3] of the last forward."""
@@ -205,9 +244,48 @@ class Renderer:
         # Slots no ray covers receive no gradient from compositing: clear them.
         self.rt.clear(dsigma)
         self.rt.clear(drgb)
-        self.composite.backward(*self._saved, dcolor, self._no_grad, self._no_grad,
+        no_grad = self._rendered.no_grad
+        self.composite.backward(*self._saved, dcolor, no_grad, no_grad,
                                 out=(dsigma, drgb))
         self.field.backward(dsigma, drgb, n)
+
+
+class BatchBuffers:
+    """The device buffers of one ray batch: per ray, its ray range, outputs
+    and unused output gradients; per sample slot, its packed samples."""
+
+    def __init__(self, rt, dtype, n_rays: int, capacity: int, held_out: bool):
+        self.rt, self.dtype, self.n_rays = rt, dtype, n_rays
+        # t_near, t_far: real [R]; color real [R, 3], opacity, depth real [R]
+        self.bounds = (rt.empty(n_rays, dtype), rt.empty(n_rays, dtype))
+        self.outputs = (rt.empty((n_rays, 3), dtype), rt.empty(n_rays, dtype),
+                        rt.empty(n_rays, dtype))
+        self.no_grad = rt.zeros(n_rays, dtype)  # real [R]
+        if held_out:
+            # the held-out transform's row for every ray: int32 [R] zeros;
+            # the transformed colours: real [R, 3]
+            self.held_out_rows = rt.zeros(n_rays, np.int32)
+            self.shown = rt.empty((n_rays, 3), dtype)
+        self.grow(capacity)
+
+    def grow(self, capacity: int):
+        """Sample buffers of C = capacity slots (the old samples are dropped)."""
+        self.samples = PackedSamples.empty(self.rt, self.n_rays, capacity, self.dtype)
+        self.capacity = capacity
+
+
+@dataclass
+class RayBatch:
+    """Rays marched by :meth:`Renderer.march`, waiting for :meth:`Renderer.render`."""
+
+    origins: object  # real [R, 3]
+    directions: object  # real [R, 3]
+    seed: int
+    step: int
+    jitter: bool
+    buffers: BatchBuffers
+    total: PendingRead | None = None  # the marched total on its way (with a grid)
+    slots: int | None = None  # what evaluated_slots made of it
 
 
 def balanced_chunk(n: int, chunk: int) -> int:

@@ -2,7 +2,9 @@
 checkpoints, renders and the PSNR-against-time plot.
 
 Training time counts only the steps (evaluation, checkpoints and renders are
-excluded). Held-out PSNR is measured at fixed training times (5, 10, 20, 30,
+excluded). The loop does not wait for a step: it waits for the queue (and
+reads the loss, checking that it is finite) when a step logs, before a
+checkpoint or an evaluation, and at the end (:meth:`Run.settle`). Held-out PSNR is measured at fixed training times (5, 10, 20, 30,
 60, 120, 180, 300 s, then every 5 minutes) and at the end, so a curve of
 quality against time comes out of every run. The final evaluation scores
 every held-out view (or every k-th: ``RunOptions.eval_views_every``). The
@@ -211,6 +213,22 @@ class Run:
                       f"{row['psnr']:.2f} dB ({row['n_views']} of {row['of']} views)")
 
     # -- the loop -----------------------------------------------------------
+    def settle(self) -> tuple[float, float]:
+        """Wait for the enqueued steps (the wait counts as training time) and
+        return the last step's (loss, mse); raise if the loss is not finite,
+        naming the first stage of that step whose output is not."""
+        t0 = time.monotonic()
+        loss, mse = self.trainer.last_loss()
+        self.train_seconds += time.monotonic() - t0
+        if not math.isfinite(loss):
+            step = self.trainer.step_count
+            raise NumericalError(
+                f"training diverged by step {step}: loss {loss} (the loss is read when a "
+                f"step logs, checkpoints or evaluates); first non-finite stage of step "
+                f"{step}: {self.trainer.diagnose()}. The last good checkpoint is "
+                f"{self.out / 'checkpoint.npz'}")
+        return loss, mse
+
     def train(self, options: RunOptions) -> dict:
         """Train until the budget is spent or a signal arrives; then save,
         evaluate every held-out view, render, plot. Returns the final
@@ -236,38 +254,36 @@ class Run:
             while not stopped() and not budget_spent():
                 t0 = time.monotonic()
                 last_save = t0 if last_save is None else last_save
-                trainer.step()
-                loss, mse = trainer.last_loss()  # waits for the step
+                trainer.step()  # enqueues the step: the queue runs a step behind the host
                 self.train_seconds += time.monotonic() - t0
-                if not math.isfinite(loss):
-                    raise NumericalError(
-                        f"training diverged at step {trainer.step_count}: loss {loss}; first "
-                        f"non-finite stage: {trainer.diagnose()}. The last good checkpoint "
-                        f"is {self.out / 'checkpoint.npz'}")
                 if trainer.step_count % options.log_every == 0:
+                    loss, mse = self.settle()
                     self.log({"kind": "train", "step": trainer.step_count,
                               "seconds": round(self.train_seconds, 3), "loss": loss,
                               "psnr": round(psnr_from_mse(mse), 3),
                               "lr": trainer.schedule(trainer.step_count - 1),
                               "batch_rays": trainer.batch_rays,
                               "samples_per_step": trainer.renderer.n_evaluated})
-                bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{psnr_from_mse(mse):.2f}",
-                                steps_per_s=f"{trainer.step_count / max(self.train_seconds, 1e-9):.1f}",
-                                refresh=False)
+                    bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{psnr_from_mse(mse):.2f}",
+                                    steps_per_s=f"{trainer.step_count / max(self.train_seconds, 1e-9):.1f}",
+                                    refresh=False)
                 bar.update(1 if max_steps is not None else
                            round(self.train_seconds - start_seconds) - bar.n)
                 if self.train_seconds >= self.next_eval_s and not budget_spent():
+                    self.settle()
                     self.save()  # the evaluation does not change the model
                     last_save = time.monotonic()
                     self.evaluate_along_the_way(self.train_seconds - start_seconds, bar,
                                                 options.progress)
                     self.next_eval_s = next_eval_time(self.train_seconds)
                 if time.monotonic() - last_save >= options.checkpoint_every_s:
+                    self.settle()
                     self.save()
                     last_save = time.monotonic()
                 if self.hook is not None:
                     self.hook.between_steps(self)
         bar.close()
+        self.settle()
         if self.saved_step != trainer.step_count:
             self.save()
         final = self.evaluate(test_views, write_renders=True, progress=options.progress)

@@ -5,7 +5,11 @@
     [-> each ray's image's colour transform (appearance on)] -> colour loss
     -> backward through [the colour transform,] compositing and the field -> Adam
 
-The host enqueues kernels only; it reads the loss back when it logs.
+The host enqueues kernels only; it reads the loss back when it logs. The
+one read of a step, the number of samples its rays were marched to (which
+sizes the network's launches), was enqueued during the step before, ahead
+of that step's network work (:meth:`Trainer.step`): waiting for it never
+empties the queue.
 """
 
 from __future__ import annotations
@@ -117,20 +121,9 @@ class Trainer:
         self.samples_seen = 0  # network samples of all steps (forward, backward, Adam)
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
         self._loss = rt.zeros(2, dtype)  # real [2] (loss, mse)
-        self._allocate(config.batch_rays)
-
-    def _allocate(self, batch_rays: int):
-        """Per-step buffers for batch_rays rays: picks int32 [B] x2; target,
-        origins, directions, dcolor real [B, 3]."""
-        rt, b, dtype = self.rt, batch_rays, self.dtype
-        self.batch_rays = b
-        self._picks = (rt.empty(b, np.int32), rt.empty(b, np.int32))
-        self._target = rt.empty((b, 3), dtype)
-        self._rays = (rt.empty((b, 3), dtype), rt.empty((b, 3), dtype))
-        self._dcolor = rt.empty((b, 3), dtype)
-        if self.transforms is not None:
-            # the transformed colours and the gradient of the rendered ones
-            self._shown, self._drendered = rt.empty((b, 3), dtype), rt.empty((b, 3), dtype)
+        self.batch_rays = config.batch_rays  # rays of the next step
+        self._slots = [None, None]  # the StepBuffers of even and odd steps
+        self._next = self._current = None  # the marched StepBatch of the next step, this one's
 
     def parameters(self) -> list:
         """(param, grad) pairs in the optimizer's order: the field's, then
@@ -138,42 +131,59 @@ class Trainer:
         own = [] if self.transforms is None else [(self.transforms, self.dtransforms)]
         return self.field.parameters() + own
 
-    def _adapt_batch(self):
-        """Keep samples per step near target_samples (see adapted_batch_rays)."""
-        b, self.samples_per_ray = adapted_batch_rays(self.config, self.batch_rays,
-                                                     self.samples_per_ray,
-                                                     self.renderer.n_evaluated)
-        if b != self.batch_rays:
-            self._allocate(b)
-
-    def step(self):
-        """Enqueue one training step (returns at once)."""
-        cfg, rays = self.config, self.renderer.rays
-        if self.grid is not None and self.step_count % cfg.grid_update_every == 0:
-            self.grid.update(self.field, self.step_count)
-        image_index, pixel_index = rays.pick_pixels(
-            self.batch_rays, self.n_images, self.height * self.width, cfg.seed,
-            self.step_count, out=self._picks)
-        target = rays.gather_rgb(self.images, image_index, pixel_index, out=self._target)
+    def _start_batch(self, step: int) -> "StepBatch":
+        """Pick the pixels of training step ``step``, gather their colours,
+        make their rays and march them (:meth:`Renderer.march`) into the
+        buffers of slot step % 2; returns at once."""
+        cfg, slot = self.config, step % 2
+        buffers = self._slots[slot]
+        if buffers is None or buffers.batch_rays != self.batch_rays:
+            buffers = self._slots[slot] = StepBuffers(self.rt, self.dtype, self.batch_rays,
+                                                      self.transforms is not None)
+        image_index, pixel_index = self.renderer.rays.pick_pixels(
+            self.batch_rays, self.n_images, self.height * self.width, cfg.seed, step,
+            out=buffers.picks)
+        target = self.renderer.rays.gather_rgb(self.images, image_index, pixel_index,
+                                               out=buffers.target)
         origins, directions = self.camera_rays.from_pixels(
             image_index, pixel_index, self.poses, self.intrinsics, self.width,
-            distortion=self.distortion, out=self._rays)
-        color, _, _ = self.renderer.forward(origins, directions, self.background,
-                                            cfg.seed, self.step_count, jitter=True)
-        shown = color
+            distortion=self.distortion, out=buffers.rays)
+        rays = self.renderer.march(origins, directions, cfg.seed, step, jitter=True, slot=slot)
+        return StepBatch(image_index, target, rays, buffers)
+
+    def step(self):
+        """Enqueue one training step. It waits only for the sample total of
+        its own rays, marched and sent on its way during the step before
+        (the first step of a Trainer marches its own), then marches the next
+        step's rays ahead of its own network work: the queue it leaves holds
+        a whole step. The occupancy grid's update at step s serves the
+        marches of steps s + 1 on."""
+        cfg = self.config
+        if self._next is None:
+            self._next = self._start_batch(self.step_count)
+        batch = self._current = self._next
+        n = self.renderer.evaluated_slots(batch.rays)
+        if self.grid is not None and self.step_count % cfg.grid_update_every == 0:
+            self.grid.update(self.field)
+        if self.grid is not None and cfg.target_samples:
+            self.batch_rays, self.samples_per_ray = adapted_batch_rays(
+                cfg, batch.buffers.batch_rays, self.samples_per_ray, n)
+        self._next = self._start_batch(self.step_count + 1)
+        color, _, _ = self.renderer.render(batch.rays, self.background)
+        shown, b = color, batch.buffers
         if self.transforms is not None:
-            shown = self.appearance.forward(self.transforms, color, image_index, out=self._shown)
-        _, dcolor = self.loss_stage.forward(shown, target, self._dcolor, self._loss)
+            shown = self.appearance.forward(self.transforms, color, batch.image_index,
+                                            out=b.shown)
+        _, dcolor = self.loss_stage.forward(shown, batch.target, b.dcolor, self._loss)
         if self.transforms is not None:
-            dcolor = self.appearance.backward(self.transforms, color, image_index, dcolor,
-                                              self.dtransforms, dcolor=self._drendered)
+            dcolor = self.appearance.backward(self.transforms, color, batch.image_index, dcolor,
+                                              self.dtransforms, dcolor=b.drendered)
         self.renderer.backward(dcolor)
-        self.samples_seen += self.renderer.n_evaluated
+        self.samples_seen += n
         # skipped on the device if the loss is not finite (see diagnose)
         self.optimizer.step(self.schedule(self.step_count), guard=self._loss)
+        self.rt.flush()
         self.step_count += 1
-        if self.grid is not None and cfg.target_samples:
-            self._adapt_batch()
 
     def progress(self) -> dict:
         """What resuming needs beyond the arrays (JSON-able): the step (which
@@ -205,8 +215,8 @@ class Trainer:
         restore_grid(self.grid, checkpoint["grid"], source)
         self.step_count = int(run["step"])
         self.samples_per_ray = float(run["samples_per_ray"])
-        if run["batch_rays"] != self.batch_rays:
-            self._allocate(int(run["batch_rays"]))
+        self.batch_rays = int(run["batch_rays"])
+        self._next = None  # marched from the restored grid at the next step
 
     def diagnose(self) -> str:
         """Name the first stage of the last step whose output is not finite.
@@ -220,7 +230,7 @@ class Trainer:
         checks = [(f"parameter {k} (before the step)", p) for k, (p, _) in enumerate(params)]
         checks += self.renderer.stage_outputs()
         if self.transforms is not None:
-            checks.append(("transformed colour (appearance)", self._shown))
+            checks.append(("transformed colour (appearance)", self._current.buffers.shown))
         checks.append(("loss", self._loss))
         checks += [(f"gradient of parameter {k} (backward)", g) for k, (_, g) in enumerate(params)]
         for name, buffer in checks:
@@ -234,6 +244,31 @@ class Trainer:
         """(loss, mse) of the last step (waits for the queue)."""
         loss, mse = self._loss.get()
         return float(loss), float(mse)
+
+
+class StepBuffers:
+    """The per-step device buffers of a batch of B rays: picks int32 [B] x2;
+    target, origins, directions, dcolor real [B, 3] (with appearance, also
+    the transformed colours and the gradient of the rendered ones)."""
+
+    def __init__(self, rt, dtype, batch_rays: int, appearance: bool):
+        b, self.batch_rays = batch_rays, batch_rays
+        self.picks = (rt.empty(b, np.int32), rt.empty(b, np.int32))
+        self.target = rt.empty((b, 3), dtype)
+        self.rays = (rt.empty((b, 3), dtype), rt.empty((b, 3), dtype))
+        self.dcolor = rt.empty((b, 3), dtype)
+        if appearance:
+            self.shown, self.drendered = rt.empty((b, 3), dtype), rt.empty((b, 3), dtype)
+
+
+@dataclass
+class StepBatch:
+    """A training step's rays, marched ahead (:meth:`Trainer._start_batch`)."""
+
+    image_index: object  # int32 [B], the image of each ray
+    target: object  # real [B, 3], the pixels' colours
+    rays: object  # the renderer's RayBatch
+    buffers: StepBuffers
 
 
 def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: float,

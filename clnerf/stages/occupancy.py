@@ -8,12 +8,12 @@ uint32 [ceil(G^3 / 32)]`` (cell (i, j, k), i along x, is c = (i G + j) G + k;
 its bit is bit c % 32 of word c / 32), and a coarse level of B^3 blocks of
 8^3 cells, B = ceil(G / 8), ``block_bitfield: uint32 [ceil(B^3 / 32)]`` in
 the same layout, a block occupied iff any of its cells is (the marcher jumps
-over empty blocks). An update at training step s:
+over empty blocks). Update u (the grid's u-th, from 0):
 
 1. picks cells: all of them in the first ``warmup_updates`` updates, then the
    occupied ones and each other cell with probability ``fraction`` (Philox
-   keyed by the seed at counter (c, 0, s, stream), so an update is a pure
-   function of the seed, the step and the field);
+   keyed by the seed at counter (c, 0, u, stream), so an update is a pure
+   function of the seed, u, the bitfield before it and the field);
 2. evaluates the field's density sigma_c at one uniformly jittered point of
    each picked cell (in [-1, 1]^3, the field's coordinates);
 3. decays and refreshes the picked cells: ``density_c = max(density_c decay,
@@ -27,7 +27,11 @@ over empty blocks). An update at training step s:
 5. rebuilds the coarse level from the bitfield.
 
 Everything runs on the device; the one host read is the number of picked
-cells (one int), which sizes the field's evaluation. Before the first update
+cells (one int), which sizes the field's evaluation. The picks depend on the
+bitfield only, so each update picks the next one's cells as it ends and
+sends their number on its way (:meth:`Runtime.read_later`): by the next
+update it has long arrived, and waiting for it never empties the queue.
+Before the first update
 the grid is all occupied (``density`` 0), so marching then is uniform
 marching. Densities are per world unit, like those the renderer composites.
 """
@@ -126,21 +130,23 @@ class OccupancyGrid(Stage):
         up[:, 2] = 1
         self._directions = rt.to_device(up)
         self._sampler = Sampler(rt, self.dtype)
+        self._n_picked = self._pick_cells()
 
-    def update(self, field, step: int):
-        """Refresh the grid from ``field`` at training step ``step``.
+    def update(self, field):
+        """Refresh the grid from ``field`` (see the module docstring).
 
         ``field.forward(positions, directions, n) -> (sigma real [n], rgb)``
         with blocked positions real [NB, 3, 16] in [-1, 1]^3; the update
         calls it chunk by chunk, so call this between training steps (it
-        overwrites what the field saved for its backward). Reads one int
-        (the number of picked cells) back.
+        overwrites what the field saved for its backward). Waits for the
+        number of cells it picked when the last update ended.
         """
-        n_picked = self._pick_cells(step)
+        n_picked = int(self._n_picked.result()[0])
         for first in range(0, n_picked, self.chunk):
-            self._refresh_cells(field, first, min(self.chunk, n_picked - first), step)
+            self._refresh_cells(field, first, min(self.chunk, n_picked - first))
         self._rebuild_bitfield()
         self.updates += 1
+        self._n_picked = self._pick_cells()
 
     def state(self) -> dict:
         """What a checkpoint keeps of the grid, as host arrays: ``density``
@@ -165,6 +171,7 @@ class OccupancyGrid(Stage):
         self.bitfield.set(np.ascontiguousarray(bitfield, np.uint32))
         self.updates = int(updates)
         self._rebuild_blocks()
+        self._n_picked = self._pick_cells()
 
     def set_occupancy(self, occupied):
         """Mark the cells occupied by a host array (bool [G^3] in the flat cell
@@ -172,24 +179,26 @@ class OccupancyGrid(Stage):
         the densities stay as they are."""
         self.bitfield.set(pack_bits(np.asarray(occupied, bool).reshape(-1)))
         self._rebuild_blocks()
+        self._n_picked = self._pick_cells()
 
     def occupied_fraction(self) -> float:
         """Share of the cells marked occupied (reads the bitfield back)."""
         return int(np.bitwise_count(self.bitfield.get()).sum()) / self.n_cells
 
-    def _pick_cells(self, step: int) -> int:
-        """List the cells to refresh in self._cells; returns their number."""
+    def _pick_cells(self):
+        """List the cells the next update refreshes in self._cells; returns
+        their number on its way to the host (a PendingRead of int32 [1])."""
         n = self.n_cells
         self.rt.launch(self.kernel("occupancy_select"), n, LOCAL_SIZE, np.int32(n),
                        np.int32(self.updates < self.warmup_updates),
-                       self.dtype.type(self.fraction), philox_key(self.seed), np.uint32(step),
-                       self.bitfield, self._picks)
+                       self.dtype.type(self.fraction), philox_key(self.seed),
+                       np.uint32(self.updates), self.bitfield, self._picks)
         self._sampler.pack(self._picks, self._picked)
         self.rt.launch(self.kernel("occupancy_compact"), n, LOCAL_SIZE, np.int32(n),
                        self._picks, self._cells)
-        return int(self._picked.get()[0])  # the update's one host read
+        return self.rt.read_later(self._picked)  # the update's one host read
 
-    def _refresh_cells(self, field, first: int, n: int, step: int):
+    def _refresh_cells(self, field, first: int, n: int):
         """Evaluate the field in listed cells first .. first + n - 1 and
         fold the densities in."""
         blocks = n_blocks(n)
@@ -197,7 +206,7 @@ class OccupancyGrid(Stage):
         self.rt.launch(self.kernel("occupancy_cell_points"), blocks * BLOCK, LOCAL_SIZE,
                        np.int32(first), np.int32(n), np.int32(blocks * BLOCK),
                        np.int32(self.resolution), self.dtype.type(2 / self.resolution),
-                       philox_key(self.seed), np.uint32(step), self._cells, positions)
+                       philox_key(self.seed), np.uint32(self.updates), self._cells, positions)
         sigma, _ = field.forward(positions, self._directions[:blocks], n)
         self.rt.launch(self.kernel("occupancy_decay_max"), n, LOCAL_SIZE, np.int32(first),
                        np.int32(n), self.dtype.type(self.decay), self._cells, sigma,
