@@ -133,9 +133,10 @@ def test_oclgrind_training_steps_and_renders(grind, model, scene, dtype):
     bounds = CONTRACTED if contracted else BOUNDS
     trainer = Trainer(grind, tiny_views(dtype), bounds, (1.0, 1.0, 1.0), config)
     assert trainer.renderer.sampler.contraction == bounds.contraction
-    trainer.step()  # with a grid: its first update refreshes every cell (warm-up)
     if trainer.grid is not None:
-        trainer.grid.warmup_updates = 1  # the next update refreshes a random share
+        # one warm-up update: the first step's refreshes every cell, the second's a random share
+        trainer.grid.warmup_updates = 1
+    trainer.step()
     trainer.step()
     assert np.isfinite(trainer.last_loss()).all()
     assert_no_reports(grind)

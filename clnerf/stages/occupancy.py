@@ -30,7 +30,8 @@ Everything runs on the device; the one host read is the number of picked
 cells (one int), which sizes the field's evaluation. The picks depend on the
 bitfield only, so each update picks the next one's cells as it ends and
 sends their number on its way (:meth:`Runtime.read_later`): by the next
-update it has long arrived, and waiting for it never empties the queue.
+update it has long arrived, and waiting for it never empties the queue
+(the first update of a grid picks its own cells).
 Before the first update
 the grid is all occupied (``density`` 0), so marching then is uniform
 marching. Densities are per world unit, like those the renderer composites.
@@ -130,7 +131,7 @@ class OccupancyGrid(Stage):
         up[:, 2] = 1
         self._directions = rt.to_device(up)
         self._sampler = Sampler(rt, self.dtype)
-        self._n_picked = self._pick_cells()
+        self._n_picked = None  # the next update's pick count on its way, once an update made it
 
     def update(self, field):
         """Refresh the grid from ``field`` (see the module docstring).
@@ -139,9 +140,11 @@ class OccupancyGrid(Stage):
         with blocked positions real [NB, 3, 16] in [-1, 1]^3; the update
         calls it chunk by chunk, so call this between training steps (it
         overwrites what the field saved for its backward). Waits for the
-        number of cells it picked when the last update ended.
+        number of cells the last update picked for it as it ended (the
+        first update of a grid, or the first after :meth:`load_state` or
+        :meth:`set_occupancy`, picks them itself and waits for the queue).
         """
-        n_picked = int(self._n_picked.result()[0])
+        n_picked = int((self._n_picked or self._pick_cells()).result()[0])
         for first in range(0, n_picked, self.chunk):
             self._refresh_cells(field, first, min(self.chunk, n_picked - first))
         self._rebuild_bitfield()
@@ -171,7 +174,7 @@ class OccupancyGrid(Stage):
         self.bitfield.set(np.ascontiguousarray(bitfield, np.uint32))
         self.updates = int(updates)
         self._rebuild_blocks()
-        self._n_picked = self._pick_cells()
+        self._n_picked = None  # picked again from this bitfield
 
     def set_occupancy(self, occupied):
         """Mark the cells occupied by a host array (bool [G^3] in the flat cell
@@ -179,7 +182,7 @@ class OccupancyGrid(Stage):
         the densities stay as they are."""
         self.bitfield.set(pack_bits(np.asarray(occupied, bool).reshape(-1)))
         self._rebuild_blocks()
-        self._n_picked = self._pick_cells()
+        self._n_picked = None  # picked again from this bitfield
 
     def occupied_fraction(self) -> float:
         """Share of the cells marked occupied (reads the bitfield back)."""
