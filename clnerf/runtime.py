@@ -449,7 +449,7 @@ class Runtime:
         host = np.empty(array.shape, array.dtype)
         event = cl.enqueue_copy(self.queue, host, array.base_data, src_offset=array.offset,
                                 is_blocking=False)
-        self.queue.flush()
+        self.flush()
         return PendingRead(event, host)
 
     def flush(self):

@@ -4,8 +4,9 @@ checkpoints, renders and the PSNR-against-time plot.
 Training time counts only the steps (evaluation, checkpoints and renders are
 excluded). The loop does not wait for a step: it waits for the queue (and
 reads the loss, checking that it is finite) when a step logs, before a
-checkpoint or an evaluation, and at the end (:meth:`Run.settle`). Held-out PSNR is measured at fixed training times (5, 10, 20, 30,
-60, 120, 180, 300 s, then every 5 minutes) and at the end, so a curve of
+checkpoint or an evaluation, and at the end (:meth:`Run.settle`). Held-out
+PSNR is measured at fixed training times (5, 10, 20, 30, 60, 120, 180,
+300 s, then every 5 minutes) and at the end, so a curve of
 quality against time comes out of every run. The final evaluation scores
 every held-out view (or every k-th: ``RunOptions.eval_views_every``). The
 ones along the way score the first views of the
