@@ -124,12 +124,12 @@ def background_colour(text: str) -> tuple:
 def cmd_train(args) -> int:
     """Train a radiance field; see `clnerf train --help`."""
     from .data import SPLITS, load_dataset
-    from .run.defaults import with_data_defaults
+    from .run.defaults import table_cache_bytes, with_data_defaults
     from .run.loop import Run, RunOptions, scene_bounds
     from .run.record import train_config_from
     from .run.saved import read_run_checkpoint
     from .run.step import TrainConfig, resolved_appearance
-    from .runtime import Runtime
+    from .runtime import Runtime, select_device
     from .view.cameras import CAMERAS_FILE, TrainingCameras
 
     given = {dest: getattr(args, dest) for dest in RUN_SETTINGS if getattr(args, dest) is not None}
@@ -169,9 +169,10 @@ def cmd_train(args) -> int:
                            allow_outside=args.allow_outside, seed=config.seed,
                            progress=not args.quiet)
     chosen_appearance = config.appearance
+    device = select_device(args.device)
     if resume is None:
         config = with_data_defaults(config, overrides, dataset.train,
-                                    scene_bounds(dataset, config))
+                                    scene_bounds(dataset, config), table_cache_bytes(device))
         config = resolved_appearance(config, dataset)
     if args.print_config:
         print(json.dumps(printed_config(config, settings, data_path), indent=2))
@@ -179,7 +180,7 @@ def cmd_train(args) -> int:
     if out is None:
         out = fresh_run_folder(Path(RUNS_FOLDER) / dataset.name)
         log(f"clnerf: no --out given: writing a new run folder, {out}")
-    rt = Runtime(args.device)
+    rt = Runtime(device)
     if new_folder and args.force:  # only now that the data and the device are good
         for name in RUN_FILES:
             (out / name).unlink(missing_ok=True)
@@ -199,7 +200,8 @@ def cmd_train(args) -> int:
         log(f"clnerf: resolution: finest hash level {getattr(model, 'max_resolution', '-')}, "
             f"2^{getattr(model, 'log2_table_size', '-')} table rows, "
             f"{config.grid_resolution}^3 occupancy grid, march step = box diagonal / "
-            f"{config.march_steps_per_diagonal} (from the pixel footprint unless set; "
+            f"{config.march_steps_per_diagonal} (from the pixel footprint and the device's "
+            "cache unless set; "
             "--print-config shows every setting)")
     (out / "config.json").write_text(json.dumps(run.run_record(), indent=2) + "\n")
     TrainingCameras.of_split(dataset.train).write(out / CAMERAS_FILE)

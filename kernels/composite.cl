@@ -24,6 +24,23 @@
  * forward: dropped samples get zero gradients. Without the define (the
  * default) nothing stops.
  *
+ * Distortion loss (build with -DDISTORTION=lambda, the backward only): the
+ * backward adds the gradient of lambda / R sum_r L_dist(r), mip-NeRF 360's
+ * regulariser (Barron et al. 2022, eq. 15), to the colour loss's:
+ *   L_dist = sum_{i,j} w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 ds_i,
+ * over the samples' intervals [s(t_start_i), s(t_end_i)] (midpoint m_i,
+ * width ds_i) in the normalised ray distance
+ *   s(t) = (t - n) / (f - n)                (bounded scenes), or
+ *   s(t) = (1/n - 1/t) / (1/n - 1/f)        (DISTORTION_DISPARITY: unbounded),
+ * n, f = DISTORTION_NEAR, DISTORTION_FAR, the scene's ray range. It is small
+ * when a ray's weight gathers in one short interval and large when it is
+ * spread along the ray as a fog. With P_k = sum_{j<k} w_j, Q_k = sum_{j<k}
+ * w_j m_j and P, Q their totals over the ray (samples sorted along it),
+ *   dL_dist/dw_k = 2 (m_k (2 P_k - P) + Q - 2 Q_k) + 2/3 w_k ds_k,
+ * which enters the backward below as a term of g_k, L being linear in the
+ * w's to first order whatever its form. An extra chunked sweep makes the
+ * weights and keeps P_k, Q_k in drgb (as scratch, overwritten after use).
+ *
  * tau is a compensated (Neumaier) sum: a plain float32 running sum of many
  * similar optical depths rounds the same way at every step, and 4095 steps
  * of 69/4095 were off by ~1e-3 in tau, hence ~1e-3 relative in every T
@@ -76,6 +93,27 @@ inline real optical_depth(const real sigma, const real dt)
     const real x = dt > (real)0 ? sigma * dt : (real)0;
     return x > OPTICAL_DEPTH_MAX ? OPTICAL_DEPTH_MAX : x;
 }
+
+#ifdef DISTORTION
+#if !defined(DISTORTION_NEAR) || !defined(DISTORTION_FAR) || !defined(DISTORTION_DISPARITY)
+#error "DISTORTION needs DISTORTION_NEAR, DISTORTION_FAR and DISTORTION_DISPARITY"
+#endif
+/* s(t), the normalised ray distance of the distortion loss (file doc). */
+inline real distortion_s(const real t)
+{
+    const real n = (real)DISTORTION_NEAR, f = (real)DISTORTION_FAR;
+#if DISTORTION_DISPARITY
+    return ((real)1 / n - (real)1 / t) / ((real)1 / n - (real)1 / f);
+#else
+    return (t - n) / (f - n);
+#endif
+}
+
+inline real distortion_midpoint(const real t0, const real t1)
+{
+    return (real)0.5 * (distortion_s(t0) + distortion_s(t1));
+}
+#endif
 
 /* Forward: one work-item per ray.
  * packed_info: int32 [R, 2] (start, count)
@@ -201,6 +239,27 @@ __kernel void composite_backward(const int n_rays,
         drgb[3 * i] = drgb[3 * i + 1] = drgb[3 * i + 2] = 0;
     }
 
+#ifdef DISTORTION
+    const real dist_scale = (real)DISTORTION / (real)n_rays;
+    real p_total = 0, q_total = 0; /* P and Q of the file doc */
+    for (int first = start; first < stop; first += CHUNK) {
+        real x[CHUNK], tau[CHUNK], w[CHUNK];
+        for (int l = 0; l < CHUNK; ++l) {
+            const int i = first + l;
+            x[l] = i < stop ? optical_depth(sigma[i], t_end[i] - t_start[i]) : (real)0;
+            tau[l] = i < stop ? dsigma[i] : (real)0;
+        }
+        vstore16(exp(-vload16(0, tau)) * -expm1(-vload16(0, x)), 0, w);
+        for (int l = 0; l < CHUNK && first + l < stop; ++l) {
+            const int i = first + l;
+            drgb[3 * i + 1] = p_total;
+            drgb[3 * i + 2] = q_total;
+            p_total += w[l];
+            q_total += w[l] * distortion_midpoint(t_start[i], t_end[i]);
+        }
+    }
+#endif
+
     const real t_left = exp(-tau);
     const __global real *bg = background + r * bg_stride;
     real suffix = t_left * (dc0 * bg[0] + dc1 * bg[1] + dc2 * bg[2]);
@@ -220,8 +279,17 @@ __kernel void composite_backward(const int n_rays,
             const int l = i - first;
             const real dt = t_end[i] - t_start[i];
             const real c0 = rgb[3 * i], c1 = rgb[3 * i + 1], c2 = rgb[3 * i + 2];
-            const real g = dc0 * c0 + dc1 * c1 + dc2 * c2 + dop
-                           + ddep * (real)0.5 * (t_start[i] + t_end[i]);
+            real g = dc0 * c0 + dc1 * c1 + dc2 * c2 + dop
+                     + ddep * (real)0.5 * (t_start[i] + t_end[i]);
+#ifdef DISTORTION
+            {
+                const real m = distortion_midpoint(t_start[i], t_end[i]);
+                const real ds = distortion_s(t_end[i]) - distortion_s(t_start[i]);
+                const real p = drgb[3 * i + 1], q = drgb[3 * i + 2];
+                g += dist_scale * ((real)2 * (m * ((real)2 * p - p_total) + q_total - (real)2 * q)
+                                   + (real)(2.0 / 3.0) * w[l] * ds);
+            }
+#endif
             dsigma[i] = dt > (real)0 ? dt * (t_next[l] * g - suffix) : (real)0;
             drgb[3 * i] = w[l] * dc0;
             drgb[3 * i + 1] = w[l] * dc1;

@@ -131,21 +131,40 @@ def lego_like(size: int, n_views: int = 20):
 LEGO_BOX = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5)
 
 
-@pytest.mark.parametrize("size, finest, table, grid, steps", [
-    (100, 256, 17, 64, 512),     # the values tuned on lego 100x100
-    (200, 512, 18, 128, 1024),
-    (800, 2048, 19, 128, 1024),  # instant-ngp's for NeRF-synthetic
+CPU_CACHE = 32 << 20  # what PoCL reports for the AMD EPYC here: 2^17 rows fit half
+
+
+@pytest.mark.parametrize("size, cache, finest, table, grid, steps", [
+    (100, None, 256, 17, 64, 512),      # the values tuned on lego 100x100
+    (200, None, 512, 18, 128, 512),
+    (800, None, 2048, 19, 128, 1024),   # instant-ngp's for NeRF-synthetic
+    (100, CPU_CACHE, 256, 17, 64, 512),
+    (200, CPU_CACHE, 512, 17, 64, 512),
+    (800, CPU_CACHE, 1024, 17, 64, 512),  # what the 2^17-row table holds
 ])
-def test_resolution_follows_the_pixel_footprint(size, finest, table, grid, steps):
+def test_resolution_follows_the_pixel_footprint_and_the_cache(size, cache, finest, table,
+                                                              grid, steps):
     train = lego_like(size)
     bounds = SceneBounds(LEGO_BOX, 2.0, 6.0)
     assert box_cells(train, bounds) == pytest.approx(size * 1.034, rel=0.01)  # 3 / footprint
-    derived = data_defaults("ngp", train, bounds)
+    derived = data_defaults("ngp", train, bounds, cache)
     assert derived == {"model_config": {"max_resolution": finest, "log2_table_size": table},
                        "grid_resolution": grid, "march_steps_per_diagonal": steps}
-    contracted = data_defaults("ngp", train, SceneBounds(LEGO_BOX, 2.0, 6.0, contraction=True))
-    assert contracted["model_config"]["max_resolution"] == min(2 * finest, 4096)
+    contracted = data_defaults("ngp", train, SceneBounds(LEGO_BOX, 2.0, 6.0, contraction=True),
+                               cache)
+    # twice what the images resolve, within what the table holds
+    assert contracted["model_config"]["max_resolution"] == min(
+        2 * finest, 1 << (contracted["model_config"]["log2_table_size"] + 3) // 2)
     assert data_defaults("tiny", train, bounds) == {}
+
+
+def test_a_table_set_by_hand_bounds_the_finest_level():
+    train, bounds = lego_like(800), SceneBounds(LEGO_BOX, 2.0, 6.0)
+    derived = data_defaults("ngp", train, bounds, None, {"log2_table_size": 15})
+    assert derived["model_config"] == {"max_resolution": 512, "log2_table_size": 15}
+    assert derived["grid_resolution"] == 64
+    derived = data_defaults("ngp", train, bounds, CPU_CACHE, {"max_resolution": 4096})
+    assert derived["model_config"]["max_resolution"] == 4096
 
 
 def test_options_and_config_files_win_over_the_data(capsys, tmp_path):

@@ -28,7 +28,7 @@ from ..data.lens import PINHOLE
 from ..runtime import PendingRead
 from ..stages.appearance import Appearance, held_out_transform
 from ..stages.blocked import BLOCK, n_blocks
-from ..stages.composite import Composite
+from ..stages.composite import Composite, distortion_defines
 from ..stages.rays import Rays
 from ..stages.sampling import PackedSamples, Sampler
 
@@ -75,7 +75,10 @@ class Renderer:
 
     ``transmittance_stop`` (e.g. 1e-4) builds the compositing with early ray
     termination (see :mod:`clnerf.stages.composite` for its error bound); None
-    composites every sample.
+    composites every sample. ``distortion`` > 0 adds that weight of the
+    distortion loss to the backward (:func:`clnerf.stages.composite.
+    distortion_defines`), over the scene's ray range, in disparity for an
+    unbounded scene.
 
     :meth:`set_held_out_transform` makes a view renderer apply the mean
     colour transform of a run's training images to every ray's colour after
@@ -87,7 +90,8 @@ class Renderer:
     """
 
     def __init__(self, rt, dtype, field, bounds: SceneBounds, n_samples: int, grid=None,
-                 max_samples: int = 1024, transmittance_stop: float | None = None):
+                 max_samples: int = 1024, transmittance_stop: float | None = None,
+                 distortion: float = 0.0):
         self.rt, self.field, self.bounds, self.n_samples = rt, field, bounds, n_samples
         self.grid, self.max_samples = grid, max_samples
         self.rays = Rays(rt, dtype)
@@ -96,6 +100,9 @@ class Renderer:
         defines = {"COLOUR_LOSS_ONLY": True}
         if transmittance_stop:
             defines["TRANSMITTANCE_STOP"] = transmittance_stop
+        if distortion:
+            defines.update(distortion_defines(distortion, bounds.near, bounds.far,
+                                              bounds.contraction))
         self.composite = Composite(rt, dtype, **defines)
         self.dtype = self.composite.dtype
         self.n_evaluated = 0  # samples the field ran over in the last forward

@@ -37,6 +37,36 @@ def composite(sigma, rgb, t_start, t_end, packed_info, background):
     return torch.stack(colors), torch.stack(opacities), torch.stack(depths)
 
 
+def distortion(sigma, t_start, t_end, packed_info, near: float, far: float,
+               disparity: bool):
+    """mip-NeRF 360's distortion loss of each ray, straight from its definition
+    (a double sum over sample pairs): with the compositing weights ``w_i`` of
+    :func:`composite` and the intervals mapped to the normalised distance
+    ``s = (t - near) / (far - near)`` (or ``(1/near - 1/t) / (1/near - 1/far)``
+    with ``disparity``), midpoints ``m_i`` and widths ``ds_i``::
+
+        L = sum_{i,j} w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 ds_i.
+
+    Returns L [R]."""
+    def s_of(t):
+        if disparity:
+            return (1 / near - 1 / t) / (1 / near - 1 / far)
+        return (t - near) / (far - near)
+
+    losses = []
+    for r in range(packed_info.shape[0]):
+        start, count = int(packed_info[r, 0]), int(packed_info[r, 1])
+        s = slice(start, start + count)
+        dt = t_end[s] - t_start[s]
+        x = torch.where(dt > 0, sigma[s] * dt, torch.zeros_like(dt))
+        w = torch.exp(-(torch.cumsum(x, 0) - x)) * -torch.expm1(-x)
+        s0, s1 = s_of(t_start[s]), s_of(t_end[s])
+        m = 0.5 * (s0 + s1)
+        pairs = (w[:, None] * w[None, :] * (m[:, None] - m[None, :]).abs()).sum()
+        losses.append(pairs + (w * w * (s1 - s0)).sum() / 3)
+    return torch.stack(losses) if losses else sigma.new_zeros(0)
+
+
 # -- rays (kernels/rays.cl) ----------------------------------------------------
 
 

@@ -1,5 +1,5 @@
-"""Settings derived from the data: nothing finer than the images resolve,
-nothing coarser.
+"""Settings derived from the data and the device: nothing finer than the
+images resolve or the hash table can hold, nothing coarser.
 
 The scale that matters is the pixel footprint, the width one pixel covers at
 the scene: ``footprint = distance / focal``, the median over the training
@@ -9,20 +9,35 @@ longest edge), e.g. 104 for NeRF-synthetic lego at 100x100 and 830 at
 800x800. Model ngp (a hash grid over the box, or over contracted space whose
 foreground, the box, is half of it) takes:
 
-- ``max_resolution`` (finest hash level): the power of two at or above
-  2 cells (two cells per pixel, the sampling theorem's factor), doubled for
-  a contracted scene, within [128, 4096]: 256 for lego 100x100 (the value
-  tuned on it), 2048 at 800x800 (instant-ngp's for NeRF-synthetic);
-- ``log2_table_size``: 17 up to a finest level of 256 (tuned on lego
-  100x100), one more per doubling above, at most 19 (instant-ngp's);
-- ``grid_resolution`` (occupancy cells per axis): 64 up to a finest level
-  of 256, else 128 (instant-ngp's);
-- ``march_steps_per_diagonal``: the power of two at or above 4 cells
-  within [512, 1024], so a march step stays near a pixel footprint (512
-  tuned on lego 100x100, 1024 instant-ngp's sqrt(3)/1024 of its unit cube).
+- ``log2_table_size``: 17 up to a resolved level of 256 (tuned on lego
+  100x100), one more per doubling above, at most 19 (instant-ngp's); on a
+  CPU device at most the size whose table (L 2^T F values) fits in half the
+  device's global-memory cache (PoCL reports the last-level cache: 32 MiB
+  on the AMD EPYC here, so 2^17 rows, 16 MiB): the table's random gathers
+  then hit the cache, and on fern the step ran 1.27x the samples/s of the
+  2^19-row table;
+- ``max_resolution`` (finest hash level): what the images resolve, the power
+  of two at or above 2 cells (two cells per pixel, the sampling theorem's
+  factor), doubled for a contracted scene, within [128, 4096], but at most
+  ``2^((T + 3) // 2)``, the finest level instant-ngp pairs with its table
+  (2048 for 2^19 rows; 1024 for 2^17): a finer level in a small table is
+  mostly hash collisions. 256 for lego 100x100 (the value tuned on it),
+  2048 at 800x800 (instant-ngp's) with a 2^19 table, 1024 with 2^17;
+- ``grid_resolution`` (occupancy cells per axis): 64 with a table of up to
+  2^17 rows, else 128 (instant-ngp's): on a contracted scene the grid spans
+  all of space and its updates evaluate the field on every occupied cell;
+  on fern 64^3 ran 1.6x the steps/s of 128^3;
+- ``march_steps_per_diagonal``: the power of two at or above 4 cells, but
+  at most half the finest level, within [512, 1024], so a march step stays
+  near a pixel footprint and a finest cell (512 tuned on lego 100x100, 1024
+  instant-ngp's sqrt(3)/1024 of its unit cube with its 2048 level).
 
-Model tiny (no grid) keeps its own settings. Whatever a config file or an
-option sets wins over these.
+Five minutes of training on two CPU cores with the table cap, against the
+settings from the footprint alone: fern 504x378 23.9 against 23.4 dB, lego
+800x800 28.8 against 27.6 dB (README). Model tiny (no grid) keeps its own
+settings. Whatever a config file or an option sets wins over these, and the
+other settings follow what it sets (a table size set by hand bounds the
+finest level derived for it).
 """
 
 from __future__ import annotations
@@ -35,6 +50,7 @@ from ..models.renderer import SceneBounds
 
 MIN_MAX_RESOLUTION, MAX_MAX_RESOLUTION = 128, 4096
 BASE_TABLE_LOG2, BASE_TABLE_RESOLUTION, MAX_TABLE_LOG2 = 17, 256, 19
+MIN_TABLE_LOG2 = 14  # the smallest table a cache bound gives
 FINE_GRID_RESOLUTION = 128
 MIN_STEPS, MAX_STEPS = 512, 1024
 
@@ -58,29 +74,56 @@ def power_of_two_at_least(x: float) -> int:
     return 1 << max(0, math.ceil(math.log2(max(x, 1.0))))
 
 
-def with_data_defaults(config, overrides: dict, train, bounds: SceneBounds):
+def table_cache_bytes(device) -> int | None:
+    """The cache the hash table should fit half of on ``device``: its global
+    memory cache on a CPU, None (no bound) elsewhere."""
+    import pyopencl as cl
+
+    if device is None or not device.type & cl.device_type.CPU:
+        return None
+    return int(device.global_mem_cache_size) or None
+
+
+def with_data_defaults(config, overrides: dict, train, bounds: SceneBounds,
+                       cache_bytes: int | None = None):
     """``config`` (a TrainConfig) with the data's defaults for the fields
-    ``overrides`` (a config file's and the options') leave unset."""
+    ``overrides`` (a config file's and the options') leave unset;
+    ``cache_bytes`` as :func:`table_cache_bytes` gives it."""
     from .step import TrainConfig
 
-    derived = data_defaults(config.model, train, bounds)
+    derived = data_defaults(config.model, train, bounds, cache_bytes,
+                            overrides.get("model_config", {}))
     model_config = {**derived.pop("model_config", {}), **overrides.get("model_config", {})}
     return TrainConfig.for_model(config.model, **{**derived, **overrides,
                                                   "model_config": model_config})
 
 
-def data_defaults(model: str, train, bounds: SceneBounds) -> dict:
+def data_defaults(model: str, train, bounds: SceneBounds, cache_bytes: int | None = None,
+                  model_overrides: dict | None = None) -> dict:
     """The TrainConfig fields (with ``model_config`` overrides) this data
-    asks of ``model``; see the module docstring. Empty for a model
-    without a hash grid."""
+    asks of ``model`` on a device whose hash table should fit half of
+    ``cache_bytes`` (None: no bound); ``model_overrides``, the model fields
+    set by hand, are taken as given. See the module docstring. Empty for a
+    model without a hash grid."""
     if model != "ngp":
         return {}
+    from ..models.ngp import NGPConfig
+
+    given = model_overrides or {}
+    model_config = NGPConfig(**given)
     cells = box_cells(train, bounds)
-    finest = power_of_two_at_least(2 * cells) * (2 if bounds.contraction else 1)
-    finest = int(np.clip(finest, MIN_MAX_RESOLUTION, MAX_MAX_RESOLUTION))
-    doublings = max(0, finest.bit_length() - BASE_TABLE_RESOLUTION.bit_length())
-    steps = int(np.clip(power_of_two_at_least(4 * cells), MIN_STEPS, MAX_STEPS))
-    return {"model_config": {"max_resolution": finest,
-                             "log2_table_size": min(BASE_TABLE_LOG2 + doublings, MAX_TABLE_LOG2)},
-            "grid_resolution": 64 if finest <= BASE_TABLE_RESOLUTION else FINE_GRID_RESOLUTION,
+    resolved = power_of_two_at_least(2 * cells) * (2 if bounds.contraction else 1)
+    resolved = int(np.clip(resolved, MIN_MAX_RESOLUTION, MAX_MAX_RESOLUTION))
+    doublings = max(0, resolved.bit_length() - BASE_TABLE_RESOLUTION.bit_length())
+    table = min(BASE_TABLE_LOG2 + doublings, MAX_TABLE_LOG2)
+    if cache_bytes:
+        row_bytes = model_config.n_levels * model_config.n_features * 4  # float32
+        fitting = (cache_bytes // 2 // row_bytes).bit_length() - 1
+        table = max(MIN_TABLE_LOG2, min(table, fitting))
+    table = given.get("log2_table_size", table)
+    finest = given.get("max_resolution", min(resolved, 1 << ((table + 3) // 2)))
+    steps = int(np.clip(min(power_of_two_at_least(4 * cells), finest // 2),
+                        MIN_STEPS, MAX_STEPS))
+    return {"model_config": {"max_resolution": finest, "log2_table_size": table},
+            "grid_resolution": 64 if table <= BASE_TABLE_LOG2 else FINE_GRID_RESOLUTION,
             "march_steps_per_diagonal": steps}

@@ -144,13 +144,15 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
     "march_steps_per_diagonal": integer(1),
     "scene": one_of(SCENE_KINDS),
     "appearance": one_of(APPEARANCE_CHOICES),
+    "distortion": NON_NEGATIVE,
     "target_samples": integer(0),
     "max_batch_rays": integer(1),
     "seed": integer(0, MAX_SEED),
     "dtype": one_of(DTYPES),
 }
 # what a run record written before an option existed means by its absence
-TRAIN_CONFIG_BEFORE = {"appearance": "off"}  # no colour transforms
+TRAIN_CONFIG_BEFORE = {"appearance": "off",  # no colour transforms
+                       "distortion": 0.0}  # no distortion loss
 CAMERA_RULES = {"up": vector(3, FINITE), "centre": vector(3, FINITE), "radius": POSITIVE,
                 "elevation_deg": number("a number in [-90, 90]", lambda value: abs(value) <= 90),
                 "intrinsics": vector(4, FINITE), "height": integer(1), "width": integer(1),

@@ -57,6 +57,8 @@ class TrainConfig:
     # per-image colour transforms (clnerf.stages.appearance): on, off, or auto:
     # on where the data's exposure may vary, else off (resolved_appearance)
     appearance: str = "auto"
+    # weight of mip-NeRF 360's distortion loss (clnerf.stages.composite); 0: none
+    distortion: float = 0.0
     target_samples: int = 0  # adapt rays per step to about this many samples; 0: fixed
     max_batch_rays: int = 1 << 15  # upper bound of the adapted rays per step
     seed: int = 0  # parameter initialisation and ray/sample draws
@@ -95,7 +97,8 @@ class Trainer:
         self.model_config = spec.config(**config.model_config)
         self.field = spec.field(rt, dtype, self.model_config, seed=config.seed)
         self.grid = make_grid(rt, dtype, bounds, config)
-        self.renderer = Renderer(rt, dtype, self.field, bounds, config.n_samples, self.grid)
+        self.renderer = Renderer(rt, dtype, self.field, bounds, config.n_samples, self.grid,
+                                 distortion=config.distortion)
         self.loss_stage = ColourLoss(rt, dtype, config.loss)
         self.n_images, self.height, self.width = train.images.shape[:3]
         # transforms, dtransforms: real [N, 12] (clnerf.stages.appearance), or None
@@ -276,11 +279,13 @@ def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: fl
     """(rays of the next step, running mean of samples per ray) after a step
     of batch_rays rays that evaluated n_evaluated samples: the mean moves
     ``m <- 0.9 m + 0.1 n_evaluated / batch_rays``, and the rays become
-    ``target_samples / m`` in multiples of 256 (within [256,
-    max_batch_rays]) once that differs from batch_rays by more than 10%."""
+    ``target_samples / m`` in multiples of 64 (within [256,
+    max_batch_rays]) once that differs from batch_rays by more than 10%.
+    Multiples of 256 were too coarse where rays take ~200 samples each: on
+    fern early in training 320 rays were wanted and 256 taken."""
     samples_per_ray = 0.9 * samples_per_ray + 0.1 * n_evaluated / batch_rays
     wanted = config.target_samples / max(samples_per_ray, 1e-3)
-    b = int(np.clip(round(wanted / 256) * 256, 256, config.max_batch_rays))
+    b = int(np.clip(round(wanted / 64) * 64, 256, config.max_batch_rays))
     return (b if abs(b - batch_rays) > 0.1 * batch_rays else batch_rays), samples_per_ray
 
 

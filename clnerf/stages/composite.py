@@ -17,13 +17,35 @@ builds a variant in which a ray stops before its first sample with
 by less than ``T_stop * max(max_i rgb_i, background)``, the opacity by less
 than ``T_stop``; its backward is the exact gradient of that stopped forward.
 The default build stops nowhere.
+
+Distortion loss: ``Composite(rt, dtype, **distortion_defines(weight, near,
+far, disparity))`` builds a backward that also adds the gradient of
+``weight / R * sum_r L_dist(r)``, mip-NeRF 360's distortion loss of each ray
+(the kernel file has its definition and gradient; ``clnerf.oracle.reference.
+distortion`` the double sum it is checked against). It draws a ray's weight
+together into few short intervals, so that the fog an under-constrained
+capture grows along its rays (and the samples the occupancy grid keeps for
+it) goes away. The forward is unchanged: the loss is a gradient term only.
 """
 
 from __future__ import annotations
 
+import math
+
 from .stage import Stage
 
 LOCAL_SIZE = 32
+
+
+def distortion_defines(weight: float, near: float, far: float, disparity: bool) -> dict:
+    """Build defines of a backward with the distortion loss ``weight / R sum_r
+    L_dist(r)`` in the normalised distance of the ray range [near, far]:
+    linear in t, or in disparity 1/t for an unbounded scene (``disparity``)."""
+    if not (weight > 0 and 0 < near < far and math.isfinite(far)):
+        raise ValueError(f"distortion loss: need weight > 0 and 0 < near < far < inf, "
+                         f"got weight={weight}, near={near}, far={far}")
+    return {"DISTORTION": float(weight), "DISTORTION_NEAR": float(near),
+            "DISTORTION_FAR": float(far), "DISTORTION_DISPARITY": int(bool(disparity))}
 
 
 class Composite(Stage):
