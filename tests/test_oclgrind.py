@@ -152,7 +152,7 @@ def test_oclgrind_training_steps_and_renders(grind, model, scene, dtype):
 def test_oclgrind_stage_variants(grind, dtype):
     """What the models offer beyond their defaults, forward and backward."""
     from clnerf.stages.blocked import BLOCK, n_blocks
-    from clnerf.stages.composite import Composite
+    from clnerf.stages.composite import Composite, distortion_defines
     from clnerf.stages.encoding_frequency import FrequencyEncoding
     from clnerf.stages.encoding_hash import HashEncoding, HashEncodingConfig
     from clnerf.stages.field_head import FieldHead
@@ -180,17 +180,19 @@ def test_oclgrind_stage_variants(grind, dtype):
     frequency = FrequencyEncoding(grind, dtype, 4, include_input=True)
     y = frequency.forward(x, n)
     frequency.backward(x, dev(rng.random(y.shape).astype(dtype)), n)
-    composite = Composite(grind, dtype)  # opacity and depth gradients too
     counts = np.array([0, 1, 4, 15], np.int32)
     packed = np.stack([np.cumsum(counts) - counts, counts], 1).astype(np.int32)
     s = int(counts.sum())
-    t = np.sort(rng.uniform(0, 2, (s, 2)), 1).astype(dtype)
+    t = np.sort(rng.uniform(0.5, 2.5, 2 * s)).reshape(s, 2).astype(dtype)  # ordered along rays
     args = (dev(rng.uniform(0, 5, s).astype(dtype)), dev(rng.random((s, 3)).astype(dtype)),
             dev(t[:, 0].copy()), dev(t[:, 1].copy()), dev(packed),
             dev(np.ones(3, dtype)))
-    composite.forward(*args)
     grads = [dev(rng.random(shape).astype(dtype)) for shape in ((4, 3), 4, 4)]
-    composite.backward(*args, *grads, need_dbackground=True)
+    # opacity and depth gradients too; then the distortion loss's backward
+    for composite in (Composite(grind, dtype),
+                      Composite(grind, dtype, **distortion_defines(0.1, 0.5, 3.0, True))):
+        composite.forward(*args)
+        composite.backward(*args, *grads, need_dbackground=True)
     assert_no_reports(grind)
 
 

@@ -141,6 +141,8 @@ CPU_CACHE = 32 << 20  # what PoCL reports for the AMD EPYC here: 2^17 rows fit h
     (100, CPU_CACHE, 256, 17, 64, 512),
     (200, CPU_CACHE, 512, 17, 64, 512),
     (800, CPU_CACHE, 1024, 17, 64, 512),  # what the 2^17-row table holds
+    (800, 1 << 20, 1024, 17, 64, 512),    # a core's L2: the table stays at 2^17
+    (800, 256 << 20, 2048, 19, 128, 1024),  # a cache that holds the 2^19 rows
 ])
 def test_resolution_follows_the_pixel_footprint_and_the_cache(size, cache, finest, table,
                                                               grid, steps):

@@ -12,10 +12,10 @@ foreground, the box, is half of it) takes:
 - ``log2_table_size``: 17 up to a resolved level of 256 (tuned on lego
   100x100), one more per doubling above, at most 19 (instant-ngp's); on a
   CPU device at most the size whose table (L 2^T F values) fits in half the
-  device's global-memory cache (PoCL reports the last-level cache: 32 MiB
-  on the AMD EPYC here, so 2^17 rows, 16 MiB): the table's random gathers
-  then hit the cache, and on fern the step ran 1.27x the samples/s of the
-  2^19-row table;
+  device's global-memory cache, but not below 2^17 (a runtime may report a
+  core's L2 there): PoCL reports the last-level cache, 32 MiB on the AMD
+  EPYC here, so 2^17 rows, 16 MiB. The table's random gathers then hit the
+  cache: on fern the step ran 1.27x the samples/s of the 2^19-row table;
 - ``max_resolution`` (finest hash level): what the images resolve, the power
   of two at or above 2 cells (two cells per pixel, the sampling theorem's
   factor), doubled for a contracted scene, within [128, 4096], but at most
@@ -50,7 +50,6 @@ from ..models.renderer import SceneBounds
 
 MIN_MAX_RESOLUTION, MAX_MAX_RESOLUTION = 128, 4096
 BASE_TABLE_LOG2, BASE_TABLE_RESOLUTION, MAX_TABLE_LOG2 = 17, 256, 19
-MIN_TABLE_LOG2 = 14  # the smallest table a cache bound gives
 FINE_GRID_RESOLUTION = 128
 MIN_STEPS, MAX_STEPS = 512, 1024
 
@@ -119,7 +118,7 @@ def data_defaults(model: str, train, bounds: SceneBounds, cache_bytes: int | Non
     if cache_bytes:
         row_bytes = model_config.n_levels * model_config.n_features * 4  # float32
         fitting = (cache_bytes // 2 // row_bytes).bit_length() - 1
-        table = max(MIN_TABLE_LOG2, min(table, fitting))
+        table = max(BASE_TABLE_LOG2, min(table, fitting))
     table = given.get("log2_table_size", table)
     finest = given.get("max_resolution", min(resolved, 1 << ((table + 3) // 2)))
     steps = int(np.clip(min(power_of_two_at_least(4 * cells), finest // 2),
