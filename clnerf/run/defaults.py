@@ -33,7 +33,7 @@ foreground, the box, is half of it) takes:
   instant-ngp's sqrt(3)/1024 of its unit cube with its 2048 level).
 
 Five minutes of training on two CPU cores with the table cap, against the
-settings from the footprint alone: fern 504x378 23.9 against 23.4 dB, lego
+settings from the footprint alone: fern 504x378 23.7 against 22.9 dB, lego
 800x800 28.8 against 27.6 dB (README). Model tiny (no grid) keeps its own
 settings. Whatever a config file or an option sets wins over these, and the
 other settings follow what it sets (a table size set by hand bounds the
