@@ -128,7 +128,7 @@ def cmd_train(args) -> int:
     from .run.loop import Run, RunOptions, scene_bounds
     from .run.record import train_config_from
     from .run.saved import read_run_checkpoint
-    from .run.step import TrainConfig, resolved_appearance
+    from .run.step import TrainConfig, resolved_auto
     from .runtime import Runtime, select_device
     from .view.cameras import CAMERAS_FILE, TrainingCameras
 
@@ -173,7 +173,7 @@ def cmd_train(args) -> int:
     if resume is None:
         config = with_data_defaults(config, overrides, dataset.train,
                                     scene_bounds(dataset, config), table_cache_bytes(device))
-        config = resolved_appearance(config, dataset)
+        config = resolved_auto(config, dataset)
     if args.print_config:
         print(json.dumps(printed_config(config, settings, data_path), indent=2))
         return 0
@@ -195,6 +195,9 @@ def cmd_train(args) -> int:
     run = Run(rt, dataset, config, out, data_info, resume)
     log(f"clnerf: scene {scene_description(run.bounds, config.scene)}")
     log(f"clnerf: appearance {appearance_description(config.appearance, chosen_appearance)}")
+    if config.random_background == "on":
+        log("clnerf: training rays see their transparent pixels in front of random colours "
+            '(random_background "on": the images have alpha; "off" in a --config file to change)')
     if config.grid_resolution:
         model = run.trainer.model_config
         log(f"clnerf: resolution: finest hash level {getattr(model, 'max_resolution', '-')}, "

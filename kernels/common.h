@@ -69,6 +69,7 @@ inline __attribute__((always_inline)) lane_mask sample_lanes(int block, int n_sa
 #define PHILOX_STREAM_SAMPLE_JITTER 2u /* sampling.cl: stratified jitter */
 #define PHILOX_STREAM_MARCH_JITTER 3u  /* sampling.cl: ray-marching start offset */
 #define PHILOX_STREAM_OCCUPANCY 4u     /* occupancy.cl: cell picks and jitter */
+#define PHILOX_STREAM_BACKGROUND 5u    /* rays.cl: random training backgrounds */
 
 /* Ten rounds of: (c0, c1, c2, c3) <- (hi(M1 c2) ^ c1 ^ k0, lo(M1 c2),
  * hi(M0 c0) ^ c3 ^ k1, lo(M0 c0)) with (k0, k1) += (W0, W1) after each,

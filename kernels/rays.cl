@@ -50,6 +50,36 @@ __kernel void gather_rgb(const int n_rays, const int pixels_per_image,
     vstore3(vload3(pixel, images), ray, rgb);
 }
 
+/* Training colours on random backgrounds, for images with alpha: ray r
+ * draws its own background b_r, uniform in [0, 1)^3 from one Philox draw
+ * keyed by the seed at counter (r, 0, step, stream), and re-composites its
+ * pixel onto it:
+ *   rgb[r] = c + (1 - a) (b_r - bg) = a f + (1 - a) b_r,
+ * with c = a f + (1 - a) bg the stored colour (composited onto the shared
+ * background bg) and a the pixel's coverage. Rendered onto the same b_r,
+ * the field cannot match a transparent pixel with a haze of bg's colour.
+ * images: real [N_img, H * W, 3]; alpha: real [N_img, H * W];
+ * background: real [3]; rgb, ray_background: real [R, 3]. */
+__kernel void gather_rgb_on_random_background(
+    const int n_rays, const int pixels_per_image, const uint2 key, const uint step,
+    __global const int* image_index, __global const int* pixel_index,
+    __global const real* images, __global const real* alpha,
+    __global const real* background, __global real* rgb, __global real* ray_background)
+{
+    const int ray = get_global_id(0);
+    if (ray >= n_rays)
+        return;
+    const size_t pixel =
+        (size_t)image_index[ray] * pixels_per_image + pixel_index[ray];
+    const uint4 bits = philox4x32_10(
+        (uint4)(ray, 0, step, PHILOX_STREAM_BACKGROUND), key);
+    const real3 drawn = (real3)(philox_uniform(bits.x), philox_uniform(bits.y),
+                                philox_uniform(bits.z));
+    const real3 shared = vload3(0, background);
+    vstore3(vload3(pixel, images) + (1 - alpha[pixel]) * (drawn - shared), ray, rgb);
+    vstore3(drawn, ray, ray_background);
+}
+
 #if defined(LENS_OPENCV)
 #define LENS_COEFFICIENTS 5
 /* The undistorted point x of the distorted one xd, D(x) = xd, for OpenCV's

@@ -181,6 +181,11 @@ def test_exponential_decay_schedule():
     assert math.isclose(warm(4), lr(4) / 2, rel_tol=1e-12)
     assert all(warm(t) < warm(t + 1) for t in range(9))
     assert all(warm(t) == lr(t) for t in range(9, 200))
+    # over the budget (its share spent: progress), no faster than over the steps
+    assert lr(7, progress=0.0) == 1e-2 and lr(700, progress=2.0) == lr(100)
+    assert math.isclose(lr(900, progress=0.5), lr(50), rel_tol=1e-12)
+    assert lr(20, progress=0.5) == lr(20) and lr(20, progress=0.1) == lr(10)
+    assert math.isclose(warm(8, progress=0.05), lr(5) * 0.9, rel_tol=1e-12)
     with pytest.raises(ValueError):
         ExponentialDecay(lr0=0.0, lr1=1e-4, steps=100)
     with pytest.raises(ValueError):

@@ -26,7 +26,7 @@ from clnerf.data.dataset import Downscale
 from clnerf.models.renderer import render_image
 from clnerf.run.evaluation import evaluate_views
 from clnerf.run.loop import scene_bounds
-from clnerf.run.step import TrainConfig, Trainer, resolved_appearance, view_renderer
+from clnerf.run.step import TrainConfig, Trainer, resolved_auto, view_renderer
 from clnerf.stages.appearance import held_out_transform, matrices
 
 DOWNSCALE = 4
@@ -59,8 +59,10 @@ def drifting_scene():
 
 def trained(rt, scene, appearance: str):
     """(held-out PSNR, the learnt transforms or None, a renderer without them)."""
-    config = resolved_appearance(TrainConfig.for_model("ngp", seed=3, target_samples=8192,
-                                                       appearance=appearance), scene)
+    # on the data's own background, as the figures above were measured
+    config = resolved_auto(TrainConfig.for_model("ngp", seed=3, target_samples=8192,
+                                                 appearance=appearance,
+                                                 random_background="off"), scene)
     bounds = scene_bounds(scene, config)
     trainer = Trainer(rt, scene.train, bounds, scene.background, config)
     for _ in range(STEPS):

@@ -1,6 +1,7 @@
 """The command line end to end on the built-in scene (a few steps each)."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -45,6 +46,34 @@ def test_train_writes_every_output(trained):
     config = json.loads((trained / "config.json").read_text())
     assert config["train_config"]["model"] == "tiny"
     assert config["data"]["split_rule"] == "every 8th view held out"
+
+
+def test_learning_rate_decays_over_the_budget(tmp_path):
+    """decay "budget": lr0 (lr1 / lr0)^f, f = min(t / decay_steps, share of
+    the budget spent before step t). With decay_steps shorter than the run,
+    f is the share of its steps with --steps (the row of step 10 logs the lr
+    of step index 9 of 12) and of its minutes with --minutes."""
+    config = tmp_path / "short_decay.json"
+    config.write_text(json.dumps({"train_config": {"decay_steps": 1}}))
+    out = tmp_path / "stepped"
+    assert main(["train", "--out", str(out), "--steps", "12", "--config", str(config),
+                 "--eval-views", "13", *FAST]) == 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    recorded = json.loads((out / "config.json").read_text())["train_config"]
+    lr0, lr1 = recorded["lr"], recorded["lr_final"]
+    assert recorded["decay"] == "budget" and recorded["decay_steps"] == 1
+    row = [r for r in rows if r["kind"] == "train" and r["step"] == 10][0]
+    assert row["lr"] == pytest.approx(lr0 * (lr1 / lr0) ** (9 / 12), rel=1e-12)
+    out = tmp_path / "timed"
+    assert main(["train", "--out", str(out), "--minutes", "0.05", "--config", str(config),
+                 "--eval-views", "13", *FAST]) == 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    logged = [(r["seconds"], r["lr"]) for r in rows if r["kind"] == "train"]
+    assert len(logged) >= 2
+    for seconds, lr in logged:  # f: the share of the 3 s spent before the logged step
+        f = math.log(lr / lr0) / math.log(lr1 / lr0)
+        assert 0 < f < seconds / 3.0 + 1e-9, (seconds, lr, f)
+    assert logged[-1][1] < logged[0][1]
 
 
 def test_eval_prints_one_json_line(trained, capsys):

@@ -199,9 +199,9 @@ def test_checkpoints_follow_the_wall_clock(rt, tmp_path, monkeypatch):
     real_step, real_save = loop.Trainer.step, Run.save
     real_evaluate = loop.evaluate_views
 
-    def step(self):
+    def step(self, progress=None):
         events.append(("step", clock.now))
-        real_step(self)
+        real_step(self, progress)
         clock.now += clock.STEP_S
 
     def save(self):

@@ -157,6 +157,7 @@ def test_oclgrind_stage_variants(grind, dtype):
     from clnerf.stages.encoding_hash import HashEncoding, HashEncodingConfig
     from clnerf.stages.field_head import FieldHead
     from clnerf.stages.loss import ColourLoss
+    from clnerf.stages.rays import Rays
 
     rng = np.random.default_rng(1)
     n = 20  # samples: one full block and a partial one
@@ -193,6 +194,11 @@ def test_oclgrind_stage_variants(grind, dtype):
                       Composite(grind, dtype, **distortion_defines(0.1, 0.5, 3.0, True))):
         composite.forward(*args)
         composite.backward(*args, *grads, need_dbackground=True)
+    # training colours on random backgrounds (images with alpha): 3 rays of a 2x3 image
+    Rays(grind, dtype).gather_rgb_on_random_background(
+        dev(rng.random((1, 2, 3, 3)).astype(dtype)), dev(rng.random((1, 2, 3)).astype(dtype)),
+        dev(np.ones(3, dtype)), dev(np.zeros(3, np.int32)), dev(np.array([0, 3, 5], np.int32)),
+        seed=0, step=0)
     assert_no_reports(grind)
 
 

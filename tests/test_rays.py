@@ -127,6 +127,55 @@ def test_gather_rgb(rt, dtype, rng):
     np.testing.assert_array_equal(rgb.get(), want)
 
 
+def test_gather_rgb_on_random_background(rt, dtype, rng):
+    """Each ray's pixel re-composited onto its own Philox colour b_r:
+    c + (1 - a) (b_r - bg). The draws are exact in both precisions (24-bit
+    uniforms); float32 colours take three roundings of O(1) numbers, within
+    2 eps of the float64 value (we allow 4 eps)."""
+    n_images, n_rays, seed, step = 4, 301, 2**33 + 7, 9
+    images_rgb = rng.uniform(size=(n_images, HEIGHT, WIDTH, 3)).astype(dtype)
+    alpha = rng.uniform(size=(n_images, HEIGHT, WIDTH))
+    alpha[rng.uniform(size=alpha.shape) < 0.3] = 0.0  # transparent and opaque pixels too
+    alpha[rng.uniform(size=alpha.shape) < 0.3] = 1.0
+    alpha = alpha.astype(dtype)
+    background = rng.uniform(size=3).astype(dtype)
+    images, pixels = random_pixels(rng, n_rays, n_images)
+    stage = Rays(rt, dtype)
+    rgb, drawn = stage.gather_rgb_on_random_background(
+        rt.to_device(images_rgb), rt.to_device(alpha), rt.to_device(background),
+        rt.to_device(images), rt.to_device(pixels), seed, step)
+    want_drawn = ref.random_backgrounds(n_rays, seed, step).numpy()
+    np.testing.assert_array_equal(drawn.get(), want_drawn)
+    colour = images_rgb.reshape(n_images, -1, 3)[images, pixels].astype(np.float64)
+    cover = alpha.reshape(n_images, -1)[images, pixels, None].astype(np.float64)
+    want = colour + (1 - cover) * (want_drawn - background.astype(np.float64))
+    atol = 1e-14 if dtype == np.float64 else 4 * EPS32
+    np.testing.assert_allclose(rgb.get(), want, rtol=0, atol=atol)
+    opaque = cover[:, 0] == 1
+    assert opaque.any() and (~opaque).any()
+    np.testing.assert_array_equal(rgb.get()[opaque], colour[opaque])  # untouched
+    _, other = stage.gather_rgb_on_random_background(
+        rt.to_device(images_rgb), rt.to_device(alpha), rt.to_device(background),
+        rt.to_device(images), rt.to_device(pixels), seed, step + 1)
+    assert np.mean(other.get() != want_drawn) > 0.99
+
+
+def test_random_backgrounds_are_uniform(rt):
+    """Chi-square of each channel of 60k draws over 16 bins, and the channels
+    uncorrelated."""
+    n_rays = 60_000
+    zeros = rt.to_device(np.zeros(n_rays, np.int32))
+    stage = Rays(rt, "float")
+    _, drawn = stage.gather_rgb_on_random_background(
+        rt.to_device(np.zeros((1, 1, 1, 3), np.float32)),
+        rt.to_device(np.zeros((1, 1, 1), np.float32)), rt.to_device(np.ones(3, np.float32)),
+        zeros, zeros, seed=4, step=0)
+    drawn = drawn.get()
+    for channel in drawn.T:
+        assert uniform_chi2_pvalue(np.bincount((channel * 16).astype(int), minlength=16)) > 1e-3
+    assert np.abs(np.corrcoef(drawn.T) - np.eye(3)).max() < 0.03  # 7 sigma at n = 60k
+
+
 def device_clip(rt, stage, origins, directions, near=0.0, far=100.0):
     t_near, t_far = stage.clip_to_box(rt.to_device(origins), rt.to_device(directions),
                                       BOX, near, far)
@@ -202,9 +251,24 @@ def clip_matches(rt, stage, rng) -> bool:
     return all(np.allclose(a, b) for a, b in zip(got, want))
 
 
+def backgrounds_match(rt, stage, rng) -> bool:
+    """Re-composited colours of 64 rays against the float64 formula."""
+    images_rgb, alpha = rng.uniform(size=(2, 3, 3, 3)), rng.uniform(size=(2, 3, 3))
+    background = rng.uniform(size=3)
+    images, pixels = (rng.integers(0, n, 64).astype(np.int32) for n in (2, 9))
+    rgb, drawn = stage.gather_rgb_on_random_background(
+        *(rt.to_device(a) for a in (images_rgb, alpha, background, images, pixels)), 1, 2)
+    want_drawn = ref.random_backgrounds(64, 1, 2).numpy()
+    cover = alpha.reshape(2, -1)[images, pixels, None]
+    want = images_rgb.reshape(2, -1, 3)[images, pixels] + (1 - cover) * (want_drawn - background)
+    return np.allclose(drawn.get(), want_drawn) and np.allclose(rgb.get(), want)
+
+
 @pytest.mark.parametrize("old,new,matches", [
     ("-(v - k.w) / k.y", "(v - k.w) / k.y", rays_match),                  # y not flipped
     ("fmin(fmin(x.s1, y.s1), z.s1)", "fmin(x.s1, y.s1)", clip_matches),   # z exit missing
+    ("(1 - alpha[pixel]) * (drawn - shared)", "(drawn - shared)", backgrounds_match),  # no alpha
+    ("philox_uniform(bits.z)", "philox_uniform(bits.y)", backgrounds_match),  # blue = green
 ])
 def test_mutations_are_caught(rt, rng, old, new, matches):
     assert matches(rt, Rays(rt, "double"), rng)
@@ -222,3 +286,10 @@ def test_bad_inputs_are_refused(rt):
         stage.from_pixels(index, index, rt.to_device(np.eye(4)[None]), intrinsics, WIDTH)
     with pytest.raises(ValueError, match="2\\^31"):
         stage.pick_pixels(4, 2**16, 2**16, seed=0, step=0)
+    images = rt.to_device(np.zeros((2, HEIGHT, WIDTH, 3), np.float32))
+    white = rt.to_device(np.ones(3, np.float32))
+    picks = rt.to_device(np.zeros(3, np.int32))
+    with pytest.raises(ValueError, match="alpha has shape"):
+        stage.gather_rgb_on_random_background(
+            images, rt.to_device(np.zeros((2, WIDTH, HEIGHT), np.float32)), white, picks, picks,
+            seed=0, step=0)

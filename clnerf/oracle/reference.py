@@ -116,6 +116,7 @@ PHILOX_M = (0xD2511F53, 0xCD9E8D57)
 PHILOX_W = (0x9E3779B9, 0xBB67AE85)
 PHILOX_STREAM_PIXEL_PICK = 1
 PHILOX_STREAM_SAMPLE_JITTER = 2
+PHILOX_STREAM_BACKGROUND = 5
 _MASK32 = 0xFFFFFFFF
 
 
@@ -172,6 +173,13 @@ def pick_pixels(n_rays, n_images, pixels_per_image, seed, step):
     counter = philox_counter(torch.arange(n_rays), 0, step, PHILOX_STREAM_PIXEL_PICK)
     flat = philox_below(philox4x32_10(counter, philox_key(seed)), n_images * pixels_per_image)
     return flat // pixels_per_image, flat % pixels_per_image
+
+
+def random_backgrounds(n_rays, seed, step):
+    """Training backgrounds of one step: ray r draws Philox at counter
+    (r, 0, step, stream) and takes three uniforms. Returns float64 [R, 3]."""
+    counter = philox_counter(torch.arange(n_rays), 0, step, PHILOX_STREAM_BACKGROUND)
+    return philox_uniform(philox4x32_10(counter, philox_key(seed))[:, :3])
 
 
 # -- sampling (kernels/sampling.cl) ----------------------------------------------

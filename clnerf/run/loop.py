@@ -2,18 +2,24 @@
 checkpoints, renders and the PSNR-against-time plot.
 
 Training time counts only the steps (evaluation, checkpoints and renders are
-excluded). The loop does not wait for a step: it waits for the queue (and
-reads the loss, checking that it is finite) when a step logs, before a
+excluded). The learning rate decays over the run's budget (TrainConfig.decay
+"budget"): from lr to lr_final as the share of the minutes or of the steps
+spent, whichever is larger, goes from 0 to 1, but no faster than over
+decay_steps steps, so a long run ends on the small steps that refine it and a
+short one keeps the larger steps it still needs; a long run's evaluations
+along the way are therefore of a model at a larger learning rate than a run
+that ended there. The loop does not wait for a step: it waits for the queue
+(and reads the loss, checking that it is finite) when a step logs, before a
 checkpoint or an evaluation, and at the end (:meth:`Run.settle`). Held-out
-PSNR is measured at fixed training times (5, 10, 20, 30, 60, 120, 180,
-300 s, then every 5 minutes) and at the end, so a curve of
-quality against time comes out of every run. The final evaluation scores
-every held-out view (or every k-th: ``RunOptions.eval_views_every``). The
-ones along the way score the first views of the
-split's spread order (:func:`clnerf.run.evaluation.spread_order`), as many
-as keep all of them within EVAL_SHARE of the training time so far: cheap at
-any resolution, a large image's early evaluations are skipped (and logged
-as skipped) rather than allowed to dominate a run.
+PSNR is measured at fixed training times (5, 10, 20, 30, 60, 120, 180, 300 s,
+then every 5 minutes) and at the end, so a curve of quality against time
+comes out of every run. The final evaluation scores every held-out view (or
+every k-th: ``RunOptions.eval_views_every``). The ones along the way score
+the first views of the split's spread order
+(:func:`clnerf.run.evaluation.spread_order`), as many as keep all of them
+within EVAL_SHARE of the training time so far: cheap at any resolution, a
+large image's early evaluations are skipped (and logged as skipped) rather
+than allowed to dominate a run.
 
 Checkpoints go by the wall clock, which is what a killed run loses: the first
 one within ``checkpoint_every_s`` of the first training step, then every
@@ -42,7 +48,7 @@ from ..models.renderer import SceneBounds
 from ..outputs.camera_paths import orbit_camera
 from .checkpoint import atomic_file, save_checkpoint
 from .evaluation import evaluate_views, spread_order
-from .step import TrainConfig, Trainer, resolved_appearance, view_renderer
+from .step import TrainConfig, Trainer, resolved_auto, view_renderer
 
 # Training seconds of the held-out evaluations: round times that runs of any
 # length share (so curves compare), then every EVAL_EVERY_S.
@@ -102,7 +108,7 @@ class Run:
 
     def __init__(self, rt, dataset, config: TrainConfig, out, data_info: dict,
                  resume: dict | None = None):
-        config = resolved_appearance(config, dataset)
+        config = resolved_auto(config, dataset)
         self.rt, self.dataset, self.config = rt, dataset, config
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -251,18 +257,26 @@ class Run:
             return (self.train_seconds >= budget_s
                     or (max_steps is not None and trainer.step_count >= max_steps))
 
+        def budget_progress() -> float | None:
+            """The share of the budget spent: the larger of the time's and
+            the steps'; None without a budget."""
+            shares = [self.train_seconds / budget_s] if options.minutes is not None else []
+            shares += [trainer.step_count / max_steps] if max_steps is not None else []
+            return max(shares, default=None)
+
         with stop_on_signals() as stopped:
             while not stopped() and not budget_spent():
                 t0 = time.monotonic()
                 last_save = t0 if last_save is None else last_save
-                trainer.step()  # enqueues the step: the queue runs a step behind the host
+                # enqueues the step: the queue runs a step behind the host
+                trainer.step(budget_progress())
                 self.train_seconds += time.monotonic() - t0
                 if trainer.step_count % options.log_every == 0:
                     loss, mse = self.settle()
                     self.log({"kind": "train", "step": trainer.step_count,
                               "seconds": round(self.train_seconds, 3), "loss": loss,
                               "psnr": round(psnr_from_mse(mse), 3),
-                              "lr": trainer.schedule(trainer.step_count - 1),
+                              "lr": trainer.lr,
                               "batch_rays": trainer.batch_rays,
                               "samples_per_step": trainer.renderer.n_evaluated})
                     bar.set_postfix(loss=f"{loss:.4f}", psnr=f"{psnr_from_mse(mse):.2f}",

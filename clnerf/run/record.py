@@ -24,7 +24,7 @@ from ..data.lens import COEFFICIENTS, LENS_MODELS, PINHOLE
 from ..errors import DataError
 from ..models import MODELS
 from ..stages.loss import LOSS_DEFINES
-from .step import APPEARANCE_CHOICES, TrainConfig
+from .step import DECAY_CHOICES, SWITCH_CHOICES, TrainConfig
 
 DTYPES = ("float32", "float64")
 SCENE_KINDS = ("auto", "bounded", "unbounded")
@@ -135,6 +135,7 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
     "loss": one_of(LOSS_DEFINES),
     "lr": POSITIVE,
     "lr_final": POSITIVE,
+    "decay": one_of(DECAY_CHOICES),
     "decay_steps": integer(1),
     "warmup_steps": integer(0),
     "adam_eps": POSITIVE,
@@ -143,7 +144,8 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
     "grid_update_every": integer(1),
     "march_steps_per_diagonal": integer(1),
     "scene": one_of(SCENE_KINDS),
-    "appearance": one_of(APPEARANCE_CHOICES),
+    "appearance": one_of(SWITCH_CHOICES),
+    "random_background": one_of(SWITCH_CHOICES),
     "distortion": NON_NEGATIVE,
     "target_samples": integer(0),
     "max_batch_rays": integer(1),
@@ -152,6 +154,8 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
 }
 # what a run record written before an option existed means by its absence
 TRAIN_CONFIG_BEFORE = {"appearance": "off",  # no colour transforms
+                       "decay": "steps",  # over decay_steps
+                       "random_background": "off",  # the data's background
                        "distortion": 0.0}  # no distortion loss
 CAMERA_RULES = {"up": vector(3, FINITE), "centre": vector(3, FINITE), "radius": POSITIVE,
                 "elevation_deg": number("a number in [-90, 90]", lambda value: abs(value) <= 90),

@@ -28,7 +28,8 @@ from ..stages.loss import ColourLoss
 from ..stages.rays import Rays
 from .checkpoint import restore_appearance, restore_grid, restore_parameters
 
-APPEARANCE_CHOICES = ("auto", "on", "off")
+SWITCH_CHOICES = ("auto", "on", "off")  # of appearance and random_background
+DECAY_CHOICES = ("budget", "steps")  # what the learning rate decays over
 
 
 @dataclass
@@ -45,8 +46,12 @@ class TrainConfig:
     n_samples: int = 64  # stratified samples per ray in the box (without a grid)
     loss: str = "mse"  # colour loss: mse or huber
     lr: float = 5e-3  # initial Adam learning rate
-    lr_final: float = 5e-4  # learning rate reached at decay_steps, held after
-    decay_steps: int = 3000  # length of the exponential learning-rate decay
+    lr_final: float = 5e-4  # learning rate reached at the end of the decay, held after
+    # the exponential decay from lr to lr_final runs over: "budget", the run's
+    # (clnerf.run.loop.Run: its minutes or steps, whichever ends first) but
+    # over at least decay_steps steps, or "steps", decay_steps steps
+    decay: str = "budget"
+    decay_steps: int = 3000  # the shortest decay (steps)
     warmup_steps: int = 0  # linear learning-rate warm-up
     adam_eps: float = 1e-8  # Adam's epsilon
     adam_beta2: float = 0.999  # Adam's second-moment decay
@@ -55,8 +60,12 @@ class TrainConfig:
     march_steps_per_diagonal: int = 512  # march step = box diagonal / this (with a grid)
     scene: str = "auto"  # bounded, unbounded (contracted beyond the box) or auto: from the data
     # per-image colour transforms (clnerf.stages.appearance): on, off, or auto:
-    # on where the data's exposure may vary, else off (resolved_appearance)
+    # on where the data's exposure may vary, else off (resolved_auto)
     appearance: str = "auto"
+    # each training ray's pixel composited onto a random colour of its own
+    # (images with alpha), and rendered onto the same: on, off, or auto: on
+    # where the training images have transparent pixels, else off (resolved_auto)
+    random_background: str = "auto"
     # weight of mip-NeRF 360's distortion loss (clnerf.stages.composite); 0: none
     distortion: float = 0.0
     target_samples: int = 0  # adapt rays per step to about this many samples; 0: fixed
@@ -76,9 +85,12 @@ class Trainer:
 
     With ``config.appearance`` "on", each training image also has a colour
     transform (:mod:`clnerf.stages.appearance`), trained by the same Adam
-    after the field's parameters; "auto" must have been resolved from the
-    data first (:func:`resolved_appearance`, as a Run does): a Trainer
-    trains without transforms unless told "on".
+    after the field's parameters. With ``config.random_background`` "on",
+    each training ray sees its pixel in front of a random colour and is
+    rendered onto the same (:meth:`Rays.gather_rgb_on_random_background`).
+    "auto" must have been resolved from the data first
+    (:func:`resolved_auto`, as a Run does): a Trainer trains without
+    transforms and on the data's background unless told "on".
 
     Args:
         rt: the runtime.
@@ -111,6 +123,7 @@ class Trainer:
                               eps=config.adam_eps)
         self.schedule = ExponentialDecay(config.lr, config.lr_final, config.decay_steps,
                                          config.warmup_steps)
+        self.lr = config.lr  # the learning rate of the last step
         # images: real [N, H, W, 3]; poses: real [N, 4, 4]; intrinsics: real [N, 4]
         self.images = rt.to_device(train.images.astype(dtype))
         self.poses = rt.to_device(train.poses.astype(dtype))
@@ -120,6 +133,12 @@ class Trainer:
         self.distortion = (None if train.distortion is None
                            else rt.to_device(train.distortion.astype(dtype)))
         self.background = rt.to_device(np.asarray(background, dtype))
+        # alpha: real [N, H, W], the coverage of the training pixels (random backgrounds)
+        self.alpha = None
+        if config.random_background == "on":
+            if train.alpha is None:
+                raise ValueError("random_background 'on' needs training images with alpha")
+            self.alpha = rt.to_device(train.alpha.astype(dtype))
         self.step_count = 0
         self.samples_seen = 0  # network samples of all steps (forward, backward, Adam)
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
@@ -142,25 +161,34 @@ class Trainer:
         buffers = self._slots[slot]
         if buffers is None or buffers.batch_rays != self.batch_rays:
             buffers = self._slots[slot] = StepBuffers(self.rt, self.dtype, self.batch_rays,
-                                                      self.transforms is not None)
+                                                      self.transforms is not None,
+                                                      self.alpha is not None)
         image_index, pixel_index = self.renderer.rays.pick_pixels(
             self.batch_rays, self.n_images, self.height * self.width, cfg.seed, step,
             out=buffers.picks)
-        target = self.renderer.rays.gather_rgb(self.images, image_index, pixel_index,
-                                               out=buffers.target)
+        if self.alpha is None:
+            target = self.renderer.rays.gather_rgb(self.images, image_index, pixel_index,
+                                                   out=buffers.target)
+            background = self.background
+        else:
+            target, background = self.renderer.rays.gather_rgb_on_random_background(
+                self.images, self.alpha, self.background, image_index, pixel_index, cfg.seed,
+                step, out=(buffers.target, buffers.background))
         origins, directions = self.camera_rays.from_pixels(
             image_index, pixel_index, self.poses, self.intrinsics, self.width,
             distortion=self.distortion, out=buffers.rays)
         rays = self.renderer.march(origins, directions, cfg.seed, step, jitter=True, slot=slot)
-        return StepBatch(image_index, target, rays, buffers)
+        return StepBatch(image_index, target, rays, background, buffers)
 
-    def step(self):
-        """Enqueue one training step. It waits only for the sample total of
-        its own rays, marched and sent on its way during the step before
-        (the first step of a Trainer marches its own), then marches the next
-        step's rays ahead of its own network work: the queue it leaves holds
-        a whole step. The occupancy grid's update at step s serves the
-        marches of steps s + 1 on."""
+    def step(self, progress: float | None = None):
+        """Enqueue one training step, its learning rate decayed by
+        ``progress``, the share of the run's budget already spent (with decay
+        "budget", no faster than over decay_steps; None: over decay_steps).
+        It waits only for the sample total of its own rays, marched and sent
+        on its way during the step before (the first step of a Trainer
+        marches its own), then marches the next step's rays ahead of its own
+        network work: the queue it leaves holds a whole step. The occupancy
+        grid's update at step s serves the marches of steps s + 1 on."""
         cfg = self.config
         if self._next is None:
             self._next = self._start_batch(self.step_count)
@@ -172,7 +200,7 @@ class Trainer:
             self.batch_rays, self.samples_per_ray = adapted_batch_rays(
                 cfg, batch.buffers.batch_rays, self.samples_per_ray, n)
         self._next = self._start_batch(self.step_count + 1)
-        color, _, _ = self.renderer.render(batch.rays, self.background)
+        color, _, _ = self.renderer.render(batch.rays, batch.background)
         shown, b = color, batch.buffers
         if self.transforms is not None:
             shown = self.appearance.forward(self.transforms, color, batch.image_index,
@@ -184,7 +212,8 @@ class Trainer:
         self.renderer.backward(dcolor)
         self.samples_seen += n
         # skipped on the device if the loss is not finite (see diagnose)
-        self.optimizer.step(self.schedule(self.step_count), guard=self._loss)
+        self.lr = self.schedule(self.step_count, progress if cfg.decay == "budget" else None)
+        self.optimizer.step(self.lr, guard=self._loss)
         self.rt.flush()
         self.step_count += 1
 
@@ -252,9 +281,10 @@ class Trainer:
 class StepBuffers:
     """The per-step device buffers of a batch of B rays: picks int32 [B] x2;
     target, origins, directions, dcolor real [B, 3] (with appearance, also
-    the transformed colours and the gradient of the rendered ones)."""
+    the transformed colours and the gradient of the rendered ones; with
+    random backgrounds, the rays' backgrounds)."""
 
-    def __init__(self, rt, dtype, batch_rays: int, appearance: bool):
+    def __init__(self, rt, dtype, batch_rays: int, appearance: bool, random_background: bool):
         b, self.batch_rays = batch_rays, batch_rays
         self.picks = (rt.empty(b, np.int32), rt.empty(b, np.int32))
         self.target = rt.empty((b, 3), dtype)
@@ -262,6 +292,8 @@ class StepBuffers:
         self.dcolor = rt.empty((b, 3), dtype)
         if appearance:
             self.shown, self.drendered = rt.empty((b, 3), dtype), rt.empty((b, 3), dtype)
+        if random_background:
+            self.background = rt.empty((b, 3), dtype)
 
 
 @dataclass
@@ -271,6 +303,7 @@ class StepBatch:
     image_index: object  # int32 [B], the image of each ray
     target: object  # real [B, 3], the pixels' colours
     rays: object  # the renderer's RayBatch
+    background: object  # real [3] (shared) or [B, 3] (per ray), behind the pixels
     buffers: StepBuffers
 
 
@@ -289,15 +322,20 @@ def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: fl
     return (b if abs(b - batch_rays) > 0.1 * batch_rays else batch_rays), samples_per_ray
 
 
-def resolved_appearance(config: TrainConfig, dataset) -> TrainConfig:
-    """``config`` with appearance "auto" decided by the data: "on" for
-    photos whose exposure and white balance may drift from shot to shot
-    (:attr:`clnerf.data.Dataset.exposure_varies`: COLMAP models,
+def resolved_auto(config: TrainConfig, dataset) -> TrainConfig:
+    """``config`` with its "auto" choices decided by the data: appearance
+    "on" for photos whose exposure and white balance may drift from shot to
+    shot (:attr:`clnerf.data.Dataset.exposure_varies`: COLMAP models,
     instant-ngp / nerfstudio photos without alpha), "off" for renders and
-    LLFF captures."""
-    if config.appearance != "auto":
-        return config
-    return dataclasses.replace(config, appearance="on" if dataset.exposure_varies else "off")
+    LLFF captures; random_background "on" where the training images have
+    transparent pixels (renders of an object), "off" for photos."""
+    decided = {}
+    if config.appearance == "auto":
+        decided["appearance"] = "on" if dataset.exposure_varies else "off"
+    if config.random_background == "auto":
+        alpha = dataset.train.alpha
+        decided["random_background"] = "on" if alpha is not None and (alpha < 1).any() else "off"
+    return dataclasses.replace(config, **decided)
 
 
 RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views

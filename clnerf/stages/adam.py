@@ -129,9 +129,13 @@ class ExponentialDecay:
 
     For the step index ``t = 0, 1, ...`` (the number of steps already taken)::
 
-        lr(t) = lr0 (lr1 / lr0)^(min(t, steps) / steps) * min(1, (t + 1) / warmup)
+        lr(t) = lr0 (lr1 / lr0)^f * min(1, (t + 1) / warmup),  f = min(t, steps) / steps
 
-    (the warm-up factor is 1 when ``warmup = 0``).
+    (the warm-up factor is 1 when ``warmup = 0``). Given the share of a
+    run's budget already spent, ``progress`` in [0, 1], the decay follows
+    the budget where it is the longer, ``f = min(t / steps, progress, 1)``:
+    over the whole of a run of more than ``steps`` steps, over ``steps``
+    steps in a shorter one (which then ends at a larger rate).
     """
 
     lr0: float
@@ -145,7 +149,8 @@ class ExponentialDecay:
         if self.steps < 1 or self.warmup < 0:
             raise ValueError(f"need steps >= 1 and warmup >= 0, got {self.steps}, {self.warmup}")
 
-    def __call__(self, t: int) -> float:
-        decay = (self.lr1 / self.lr0) ** (min(t, self.steps) / self.steps)
+    def __call__(self, t: int, progress: float | None = None) -> float:
+        f = min(t / self.steps, 1.0 if progress is None else progress, 1.0)
+        decay = (self.lr1 / self.lr0) ** f
         ramp = min(1.0, (t + 1) / self.warmup) if self.warmup else 1.0
         return self.lr0 * decay * ramp

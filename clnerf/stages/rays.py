@@ -114,6 +114,37 @@ class Rays(Stage):
                        image_index, pixel_index, images, rgb)
         return rgb
 
+    def gather_rgb_on_random_background(self, images, alpha, background, image_index,
+                                        pixel_index, seed: int, step: int, out=None):
+        """Training colours re-composited onto a random background per ray.
+
+        Ray r draws b_r uniform in [0, 1)^3 (Philox4x32-10 keyed by ``seed``
+        at counter (r, 0, step, stream)) and takes
+        ``rgb[r] = c + (1 - a) (b_r - background)``, c and a its pixel's
+        colour (composited onto ``background``) and coverage: the pixel
+        seen in front of b_r.
+
+        images: real [N_img, H, W, 3]; alpha: real [N_img, H, W];
+        background: real [3]; image_index, pixel_index: int32 [R].
+        Returns (rgb, ray_background): real [R, 3] each.
+        """
+        self.check_dtype(images=images, alpha=alpha, background=background)
+        check_int32(image_index=image_index, pixel_index=pixel_index)
+        if alpha.shape != images.shape[:3] or background.shape != (3,):
+            raise ValueError(f"alpha has shape {alpha.shape} and background "
+                             f"{background.shape}: expected {images.shape[:3]} and (3,)")
+        n_rays = image_index.shape[0]
+        rgb, ray_background = out or (None, None)
+        # rgb, ray_background: real [R, 3]
+        rgb = output(self.rt, rgb, (n_rays, 3), self.dtype, "rgb")
+        ray_background = output(self.rt, ray_background, (n_rays, 3), self.dtype,
+                                "ray_background")
+        self.rt.launch(self.kernel("gather_rgb_on_random_background"), n_rays, LOCAL_SIZE,
+                       np.int32(n_rays), np.int32(images.shape[1] * images.shape[2]),
+                       philox_key(seed), np.uint32(step), image_index, pixel_index,
+                       images, alpha, background, rgb, ray_background)
+        return rgb, ray_background
+
     def from_pixels(self, image_index, pixel_index, cam_to_world, intrinsics,
                     width: int, distortion=None, out=None):
         """Origins and unit directions of the rays through the given pixels.
