@@ -124,11 +124,10 @@ def background_colour(text: str) -> tuple:
 def cmd_train(args) -> int:
     """Train a radiance field; see `clnerf train --help`."""
     from .data import SPLITS, load_dataset
-    from .run.defaults import table_cache_bytes, with_data_defaults
-    from .run.loop import Run, RunOptions, scene_bounds
+    from .run.loop import Run, RunOptions, chosen_config
     from .run.record import train_config_from
     from .run.saved import read_run_checkpoint
-    from .run.step import TrainConfig, resolved_auto
+    from .run.step import TrainConfig
     from .runtime import Runtime, select_device
     from .view.cameras import CAMERAS_FILE, TrainingCameras
 
@@ -171,9 +170,7 @@ def cmd_train(args) -> int:
     chosen_appearance = config.appearance
     device = select_device(args.device)
     if resume is None:
-        config = with_data_defaults(config, overrides, dataset.train,
-                                    scene_bounds(dataset, config), table_cache_bytes(device))
-        config = resolved_auto(config, dataset)
+        config = chosen_config(config, overrides, dataset, device)
     if args.print_config:
         print(json.dumps(printed_config(config, settings, data_path), indent=2))
         return 0

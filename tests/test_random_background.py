@@ -64,14 +64,10 @@ def test_a_step_renders_its_rays_onto_their_own_backgrounds(rt):
         np.testing.assert_array_equal(background, ref.random_backgrounds(256, 5, step).numpy())
 
 
-def held_out_errors(random_background: str, steps: int) -> tuple[float, float]:
+def held_out_errors(rt, scene, random_background: str, steps: int) -> tuple[float, float]:
     """(mean |opacity - alpha|, PSNR on a black background) over the
-    held-out views of the built-in scene at 25x25 after ``steps`` steps of
+    held-out views of ``scene`` (the built-in one) after ``steps`` steps of
     model ngp trained on its white background."""
-    from clnerf.runtime import Runtime
-
-    rt = Runtime()
-    scene = builtin(4)
     config = TrainConfig.for_model("ngp", seed=3, target_samples=8192,
                                    random_background=random_background)
     bounds = scene_bounds(scene, config)
@@ -90,7 +86,7 @@ def held_out_errors(random_background: str, steps: int) -> tuple[float, float]:
     return float(np.mean(opacity_errors)), float(-10 * np.log10(np.mean(squared_errors)))
 
 
-def test_random_backgrounds_learn_the_coverage():
+def test_random_backgrounds_learn_the_coverage(rt):
     """Trained on white, white haze in front of the white background costs
     nothing; on random backgrounds it does, so the field learns the coverage
     and renders onto any background. Measured after 200 steps, (opacity
@@ -98,5 +94,6 @@ def test_random_backgrounds_learn_the_coverage():
     23.1 dB); seed 4 (0.038, 19.9) / (0.024, 24.3); seed 5 (0.044, 19.4) /
     (0.026, 23.1): a ratio of 0.60-0.62 and 3.7-4.4 dB, asserted as 0.75
     and 2 dB."""
-    off, on = held_out_errors("off", 200), held_out_errors("on", 200)
+    scene = builtin(4)  # 25x25
+    off, on = held_out_errors(rt, scene, "off", 200), held_out_errors(rt, scene, "on", 200)
     assert on[0] < 0.75 * off[0] and on[1] > off[1] + 2.0, (on, off)

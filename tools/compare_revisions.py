@@ -2,17 +2,26 @@
 
     python tools/compare_revisions.py REV [--downscale 8] [--seconds 120]
         [--rounds 3] [--test-every 8] [--eval-every-s 10] [--data DIR]
+        [--settings same|cli]
 
 Checks REV out into a temporary git worktree, loads the NeRF-synthetic data
 once with this tree's loader (the training split, and every k-th view of the
 official test split), and trains model ngp with each revision's own
 ``clnerf.bench.curves.OpenCLBackend`` on exactly those arrays, alternating
-REV and this tree ``--rounds`` times. Each step is waited for, as ``clnerf
-train`` does; evaluations (every ``--eval-every-s`` seconds of training, and
-at 30, 60 and 120 s) do not count as training time. Prints one JSON line per
-run and the medians: samples/s, PSNR at 30/60/120 s, time to 30 dB.
-Older revisions may pick another default device: the run sets PYOPENCL_CTX
-to PoCL's platform for them.
+REV and this tree ``--rounds`` times. ``--settings same``: both train
+``TrainConfig.for_model("ngp")`` on the images composited onto the
+background, the learning rate decayed over decay_steps (the kernels' speed
+on the same work). ``--settings cli``: each trains what its own ``clnerf
+train`` would (revisions with ``clnerf.run.loop.chosen_config``: the data's
+and the device's defaults, random backgrounds where the images have alpha,
+the learning rate decayed over ``--seconds``; older ones: the model's
+settings). Each step is waited for, as ``clnerf train`` does when it logs;
+the first, which builds the kernels, does not count as training time;
+evaluations (every ``--eval-every-s`` seconds of training, and at 30, 60
+and 120 s) do not count as training time. Prints one JSON line per run and
+the medians: samples/s, PSNR at 30/60/120 s, time to 30 dB. Older revisions
+may pick another default device: the run sets PYOPENCL_CTX to PoCL's
+platform for them.
 """
 
 from __future__ import annotations
@@ -43,13 +52,22 @@ except ImportError:  # revisions before clnerf.run
 arrays, data, down = sys.argv[1], sys.argv[2], int(sys.argv[3])
 seconds, every_s = float(sys.argv[4]), float(sys.argv[5])
 marks = sorted(float(m) for m in sys.argv[6].split(","))
+as_cli = sys.argv[7] == "cli"
 a = np.load(arrays)
 dataset = load_dataset(data, down, progress=False)
 names = [f"v{i}" for i in range(len(a["images"]))]
-train = dataclasses.replace(dataset.train, images=a["images"], alpha=None, poses=a["poses"],
-                            intrinsics=a["intrinsics"], names=names)
-backend = OpenCLBackend(get_runtime(), dataclasses.replace(dataset, train=train),
-                        TrainConfig.for_model("ngp"))
+train = dataclasses.replace(dataset.train, images=a["images"], poses=a["poses"],
+                            intrinsics=a["intrinsics"], names=names,
+                            alpha=a["alpha"] if as_cli and "alpha" in a else None)
+dataset = dataclasses.replace(dataset, train=train)
+rt, config, budget = get_runtime(), TrainConfig.for_model("ngp"), None
+if as_cli:
+    try:
+        from clnerf.run.loop import chosen_config
+        config, budget = chosen_config(config, {}, dataset, rt.device), seconds
+    except ImportError:  # revisions whose clnerf train took the model's settings
+        pass
+backend = OpenCLBackend(rt, dataset, config)
 h, w = a["test_images"].shape[1:3]
 def evaluate():
     return float(np.mean([psnr(backend.render(p, k, h, w), image) for p, k, image
@@ -57,7 +75,9 @@ def evaluate():
 train_s, samples, curve, next_eval, first_30 = 0.0, 0, [], every_s, None
 while train_s < seconds:
     start = time.perf_counter()
-    backend.step()
+    backend.step(min(train_s / budget, 1.0)) if budget else backend.step()
+    if backend.steps == 1:  # builds the kernels (PoCL caches them for later rounds)
+        continue
     train_s += time.perf_counter() - start
     samples += backend.trainer.renderer.n_evaluated
     if (every_s and train_s >= next_eval) or (marks and train_s >= marks[0]):
@@ -68,7 +88,8 @@ while train_s < seconds:
         curve.append((round(train_s, 2), backend.steps, round(value, 3)))
         if first_30 is None and value >= 30:
             first_30 = train_s
-print(json.dumps({"tree": str(clnerf.__file__), "steps": backend.steps, "train_s": train_s,
+print(json.dumps({"tree": str(clnerf.__file__), "config": dataclasses.asdict(config),
+                  "steps": backend.steps, "train_s": train_s,
                   "samples_per_s": samples / train_s, "time_to_30": first_30, "curve": curve}))
 '''
 
@@ -81,7 +102,8 @@ def export(data: str, downscale: int, test_every: int, path: Path):
 
     dataset = load_dataset(data, downscale, progress=False)
     test = dataset.test.select(np.arange(0, dataset.test.num_views, test_every))
-    np.savez(path, images=dataset.train.images, poses=dataset.train.poses,
+    alpha = {} if dataset.train.alpha is None else {"alpha": dataset.train.alpha}
+    np.savez(path, **alpha, images=dataset.train.images, poses=dataset.train.poses,
              intrinsics=dataset.train.intrinsics, test_images=test.images,
              test_poses=test.poses, test_intrinsics=test.intrinsics)
 
@@ -98,7 +120,7 @@ def pocl_platform(env: dict) -> str:
 def train(tree: Path, arrays: Path, args, env: dict) -> dict:
     done = subprocess.run([sys.executable, "-c", TRAIN, str(arrays), args.data,
                            str(args.downscale), str(args.seconds), str(args.eval_every_s),
-                           ",".join(str(m) for m in MARKS)],
+                           ",".join(str(m) for m in MARKS), args.settings],
                           capture_output=True, text=True, env={**env, "PYTHONPATH": str(tree)},
                           cwd=arrays.parent)  # not this tree's folder: python -c puts it first
     if done.returncode != 0:
@@ -122,6 +144,7 @@ def main():
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--test-every", type=int, default=8)
     parser.add_argument("--eval-every-s", type=float, default=10.0)
+    parser.add_argument("--settings", choices=("same", "cli"), default="same")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         old = Path(folder) / "old"

@@ -64,8 +64,10 @@ class OpenCLBackend:
     def steps(self) -> int:
         return self.trainer.step_count
 
-    def step(self):
-        self.trainer.step()
+    def step(self, progress: float | None = None):
+        """One step, waited for; ``progress`` as :meth:`Trainer.step` takes it
+        (the share of a budget spent; None: the schedule of decay_steps)."""
+        self.trainer.step(progress)
         loss, _ = self.trainer.last_loss()  # waits for the step
         self.samples += self.trainer.renderer.n_evaluated
         if not np.isfinite(loss):

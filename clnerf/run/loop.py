@@ -47,6 +47,7 @@ from ..metrics import psnr_from_mse
 from ..models.renderer import SceneBounds
 from ..outputs.camera_paths import orbit_camera
 from .checkpoint import atomic_file, save_checkpoint
+from .defaults import table_cache_bytes, with_data_defaults
 from .evaluation import evaluate_views, spread_order
 from .step import TrainConfig, Trainer, resolved_auto, view_renderer
 
@@ -101,6 +102,17 @@ def scene_bounds(dataset, config: TrainConfig) -> SceneBounds:
         diagonal = float(np.linalg.norm(np.subtract(aabb[3:], aabb[:3])))
         far = max(far, UNBOUNDED_FAR * diagonal)
     return SceneBounds(aabb, float(dataset.near), far, contraction=unbounded)
+
+
+def chosen_config(config: TrainConfig, overrides: dict, dataset, device) -> TrainConfig:
+    """What ``clnerf train`` trains a new run with: ``config`` (the model's
+    settings with ``overrides``, a config file's and the options') with the
+    data's and the device's defaults (:mod:`clnerf.run.defaults`) for the
+    fields ``overrides`` leave unset, and its "auto" switches decided from
+    the data (:func:`resolved_auto`)."""
+    config = with_data_defaults(config, overrides, dataset.train, scene_bounds(dataset, config),
+                                table_cache_bytes(device))
+    return resolved_auto(config, dataset)
 
 
 class Run:
