@@ -68,11 +68,17 @@ class Lines:
 
     def __init__(self, pipe):
         self.lines, self._pipe = [], pipe
-        threading.Thread(target=self._read, daemon=True).start()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
 
     def _read(self):
         for line in self._pipe:
             self.lines.append(line)
+
+    def text(self, timeout_s: float = 5.0) -> str:
+        """All the lines, once the process has closed the pipe (or after timeout_s)."""
+        self._reader.join(timeout_s)
+        return "".join(self.lines)
 
     def wait_for(self, pattern: str, process, timeout_s: float) -> re.Match:
         deadline = time.monotonic() + timeout_s
@@ -120,7 +126,7 @@ def test_browser_view_matches_offline_render_and_follows_the_mouse(chromium, tra
                                                                    tmp_path):
     port = free_port()
     server = clnerf("view", trained, "--port", port)
-    out = Lines(server.stdout)
+    out, errors = Lines(server.stdout), Lines(server.stderr)  # an undrained pipe blocks its writer
     page = second = None
     try:
         url = out.wait_for(r"viewer at (http://\S+)", server, START_TIMEOUT_S).group(1)
@@ -164,15 +170,20 @@ def test_browser_view_matches_offline_render_and_follows_the_mouse(chromium, tra
                 p.close()
         if server.poll() is None:
             server.send_signal(signal.SIGINT)  # Ctrl-C
-        server.wait(timeout=30)
-    assert server.returncode == 0, server.stderr.read()
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # reported below, with what it wrote
+            server.kill()
+            server.wait()
+    assert server.returncode == 0, (f"clnerf view ended with {server.returncode} (-9: did not "
+                                    f"exit within 30 s of SIGINT): {errors.text()[-3000:]}")
 
 
 def test_browser_training_page_and_broken_connections_leave_the_run_alone(chromium, tmp_path):
     out = tmp_path / "run"
     training = clnerf("train", "--out", out, "--minutes", "10", "--checkpoint-every", "2",
                       "--eval-views", "13", "--view", "--quiet")
-    log = Lines(training.stderr)
+    log, printed = Lines(training.stderr), Lines(training.stdout)
     pages = []
     try:
         url = log.wait_for(r"viewer at (http://\S+)", training, START_TIMEOUT_S).group(1)
@@ -198,18 +209,18 @@ def test_browser_training_page_and_broken_connections_leave_the_run_alone(chromi
             assert training.poll() is None and time.monotonic() < deadline, log.lines[-20:]
             time.sleep(0.2)
         training.send_signal(signal.SIGINT)  # Ctrl-C saves and stops, as without --view
-        stdout, _ = training.communicate(timeout=120)
+        training.wait(timeout=120)
     finally:
         for page in pages:
             page.close()
         if training.poll() is None:
             training.kill()
-            training.communicate()
-    assert training.returncode == INTERRUPTED, "".join(log.lines)[-3000:]
-    result = json.loads(stdout.splitlines()[-1])
+            training.wait()
+    assert training.returncode == INTERRUPTED, log.text()[-3000:]
+    result = json.loads(printed.text().splitlines()[-1])
     final = [row for row in read_metrics(out / "metrics.jsonl") if row["kind"] == "eval"][-1]
     assert read_run_checkpoint(out)["run"]["step"] == result["step"] == final["step"]
-    assert "Traceback" not in "".join(log.lines)
+    assert "Traceback" not in log.text()
 
 
 def trained_steps(out: Path) -> int:
