@@ -122,7 +122,8 @@ class Rays(Stage):
         at counter (r, 0, step, stream)) and takes
         ``rgb[r] = c + (1 - a) (b_r - background)``, c and a its pixel's
         colour (composited onto ``background``) and coverage: the pixel
-        seen in front of b_r.
+        seen in front of b_r. A partly covered pixel (0 < a < 1) keeps
+        b_r = ``background`` (see rays.cl).
 
         images: real [N_img, H, W, 3]; alpha: real [N_img, H, W];
         background: real [3]; image_index, pixel_index: int32 [R].
