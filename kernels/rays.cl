@@ -58,10 +58,6 @@ __kernel void gather_rgb(const int n_rays, const int pixels_per_image,
  * with c = a f + (1 - a) bg the stored colour (composited onto the shared
  * background bg) and a the pixel's coverage. Rendered onto the same b_r,
  * the field cannot match a transparent pixel with a haze of bg's colour.
- * Only pixels that are wholly empty or wholly covered (a = 0 or 1) take b_r:
- * a partly covered pixel (0 < a < 1, along a silhouette) is an area average
- * that one ray's transmittance cannot reproduce from every view, so it
- * keeps b_r = bg (rgb[r] = c) and asks only for its composited colour.
  * images: real [N_img, H * W, 3]; alpha: real [N_img, H * W];
  * background: real [3]; rgb, ray_background: real [R, 3]. */
 __kernel void gather_rgb_on_random_background(
@@ -80,10 +76,8 @@ __kernel void gather_rgb_on_random_background(
     const real3 drawn = (real3)(philox_uniform(bits.x), philox_uniform(bits.y),
                                 philox_uniform(bits.z));
     const real3 shared = vload3(0, background);
-    const real a = alpha[pixel];
-    const real3 behind = (a > 0 && a < 1) ? shared : drawn;
-    vstore3(vload3(pixel, images) + (1 - a) * (behind - shared), ray, rgb);
-    vstore3(behind, ray, ray_background);
+    vstore3(vload3(pixel, images) + (1 - alpha[pixel]) * (drawn - shared), ray, rgb);
+    vstore3(drawn, ray, ray_background);
 }
 
 #if defined(LENS_OPENCV)

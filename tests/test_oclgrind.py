@@ -194,11 +194,9 @@ def test_oclgrind_stage_variants(grind, dtype):
                       Composite(grind, dtype, **distortion_defines(0.1, 0.5, 3.0, True))):
         composite.forward(*args)
         composite.backward(*args, *grads, need_dbackground=True)
-    # training colours on random backgrounds (images with alpha): 3 rays of a 2x3
-    # image, onto an empty, a partly covered and a covered pixel
+    # training colours on random backgrounds (images with alpha): 3 rays of a 2x3 image
     Rays(grind, dtype).gather_rgb_on_random_background(
-        dev(rng.random((1, 2, 3, 3)).astype(dtype)),
-        dev(np.array([[[0.0, 0.3, 0.6], [1.0, 0.2, 0.9]]], dtype)),
+        dev(rng.random((1, 2, 3, 3)).astype(dtype)), dev(rng.random((1, 2, 3)).astype(dtype)),
         dev(np.ones(3, dtype)), dev(np.zeros(3, np.int32)), dev(np.array([0, 3, 5], np.int32)),
         seed=0, step=0)
     assert_no_reports(grind)

@@ -1,7 +1,6 @@
 """Training on random backgrounds (TrainConfig.random_background): each
 training ray sees its pixel in front of a colour of its own and is rendered
-onto the same, so a transparent pixel is matched only by empty space; a
-partly covered pixel keeps the data's background.
+onto the same, so a transparent pixel is matched only by empty space.
 
 The kernel (rays.cl gather_rgb_on_random_background) is checked against the
 float64 formula in tests/test_rays.py; here: which data turns it on, that a
@@ -51,23 +50,18 @@ def test_a_step_renders_its_rays_onto_their_own_backgrounds(rt):
     config = TrainConfig.for_model("ngp", seed=5, random_background="on", target_samples=0,
                                    batch_rays=256)
     trainer = Trainer(rt, scene.train, scene_bounds(scene, config), scene.background, config)
-    seen, cover = [], []
+    seen = []
     render = trainer.renderer.render
 
     def spy(rays, background):
-        image_index, pixel_index = (p.get() for p in trainer._current.buffers.picks)
-        cover.append(scene.train.alpha.reshape(scene.train.num_views, -1)[image_index,
-                                                                           pixel_index])
         seen.append(background.get())
         return render(rays, background)
 
     trainer.renderer.render = spy
     trainer.step()
     trainer.step()
-    for step, (background, a) in enumerate(zip(seen, cover)):
-        assert ((a > 0) & (a < 1)).any() and (a == 0).any()
-        want = ref.ray_backgrounds(ref.random_backgrounds(256, 5, step), a, scene.background)
-        np.testing.assert_array_equal(background, want.numpy())
+    for step, background in enumerate(seen):
+        np.testing.assert_array_equal(background, ref.random_backgrounds(256, 5, step).numpy())
 
 
 def held_out_errors(rt, scene, random_background: str, steps: int) -> tuple[float, float]:
@@ -96,12 +90,10 @@ def test_random_backgrounds_learn_the_coverage(rt):
     """Trained on white, white haze in front of the white background costs
     nothing; on random backgrounds it does, so the field learns the coverage
     and renders onto any background. Measured after 200 steps, (opacity
-    error, PSNR on black) off / on: seed 3 (0.042, 19.1 dB) / (0.032,
-    21.3 dB); seed 4 (0.038, 19.9) / (0.024, 22.8); seed 5 (0.044, 19.4) /
-    (0.033, 21.5): a ratio of 0.62-0.76 and 2.1-2.9 dB, asserted as 0.85
-    and 1.5 dB. (Drawing behind the partly covered pixels too, 11% of these
-    25x25 views, gave 0.60-0.62 and 3.7-4.4 dB, and cost lego 100x100 and
-    200x200 0.1-0.3 dB of PSNR on white: see the README.)"""
+    error, PSNR on black) off / on: seed 3 (0.042, 19.1 dB) / (0.026,
+    23.1 dB); seed 4 (0.038, 19.9) / (0.024, 24.3); seed 5 (0.044, 19.4) /
+    (0.026, 23.1): a ratio of 0.60-0.62 and 3.7-4.4 dB, asserted as 0.75
+    and 2 dB."""
     scene = builtin(4)  # 25x25
     off, on = held_out_errors(rt, scene, "off", 200), held_out_errors(rt, scene, "on", 200)
-    assert on[0] < 0.85 * off[0] and on[1] > off[1] + 1.5, (on, off)
+    assert on[0] < 0.75 * off[0] and on[1] > off[1] + 2.0, (on, off)

@@ -129,11 +129,9 @@ def test_gather_rgb(rt, dtype, rng):
 
 def test_gather_rgb_on_random_background(rt, dtype, rng):
     """Each ray's pixel re-composited onto its own Philox colour b_r:
-    c + (1 - a) (b_r - bg), where the pixel is wholly empty or covered; a
-    partly covered pixel keeps bg (b_r = bg, its colour untouched). The
-    draws are exact in both precisions (24-bit uniforms); float32 colours
-    take three roundings of O(1) numbers, within 2 eps of the float64 value
-    (we allow 4 eps)."""
+    c + (1 - a) (b_r - bg). The draws are exact in both precisions (24-bit
+    uniforms); float32 colours take three roundings of O(1) numbers, within
+    2 eps of the float64 value (we allow 4 eps)."""
     n_images, n_rays, seed, step = 4, 301, 2**33 + 7, 9
     images_rgb = rng.uniform(size=(n_images, HEIGHT, WIDTH, 3)).astype(dtype)
     alpha = rng.uniform(size=(n_images, HEIGHT, WIDTH))
@@ -146,23 +144,20 @@ def test_gather_rgb_on_random_background(rt, dtype, rng):
     rgb, drawn = stage.gather_rgb_on_random_background(
         rt.to_device(images_rgb), rt.to_device(alpha), rt.to_device(background),
         rt.to_device(images), rt.to_device(pixels), seed, step)
-    colour = images_rgb.reshape(n_images, -1, 3)[images, pixels].astype(np.float64)
-    cover = alpha.reshape(n_images, -1)[images, pixels].astype(np.float64)
-    draws = ref.random_backgrounds(n_rays, seed, step)
-    want_drawn = ref.ray_backgrounds(draws, cover, background).numpy()
+    want_drawn = ref.random_backgrounds(n_rays, seed, step).numpy()
     np.testing.assert_array_equal(drawn.get(), want_drawn)
-    want = colour + (1 - cover[:, None]) * (want_drawn - background.astype(np.float64))
+    colour = images_rgb.reshape(n_images, -1, 3)[images, pixels].astype(np.float64)
+    cover = alpha.reshape(n_images, -1)[images, pixels, None].astype(np.float64)
+    want = colour + (1 - cover) * (want_drawn - background.astype(np.float64))
     atol = 1e-14 if dtype == np.float64 else 4 * EPS32
     np.testing.assert_allclose(rgb.get(), want, rtol=0, atol=atol)
-    opaque, empty = cover == 1, cover == 0
-    partly = ~(opaque | empty)
-    assert opaque.any() and empty.any() and partly.any()
-    np.testing.assert_array_equal(drawn.get()[empty | opaque], draws.numpy()[empty | opaque])
-    np.testing.assert_array_equal(rgb.get()[opaque | partly], colour[opaque | partly])  # untouched
+    opaque = cover[:, 0] == 1
+    assert opaque.any() and (~opaque).any()
+    np.testing.assert_array_equal(rgb.get()[opaque], colour[opaque])  # untouched
     _, other = stage.gather_rgb_on_random_background(
         rt.to_device(images_rgb), rt.to_device(alpha), rt.to_device(background),
         rt.to_device(images), rt.to_device(pixels), seed, step + 1)
-    assert np.mean(other.get()[empty] != want_drawn[empty]) > 0.99
+    assert np.mean(other.get() != want_drawn) > 0.99
 
 
 def test_random_backgrounds_are_uniform(rt):
@@ -257,27 +252,23 @@ def clip_matches(rt, stage, rng) -> bool:
 
 
 def backgrounds_match(rt, stage, rng) -> bool:
-    """Re-composited colours of 64 rays against the float64 formula, over
-    empty, covered and partly covered pixels."""
-    images_rgb = rng.uniform(size=(2, 3, 3, 3))
-    alpha = rng.choice([0.0, 1.0, 0.25, 0.75], size=(2, 3, 3))
+    """Re-composited colours of 64 rays against the float64 formula."""
+    images_rgb, alpha = rng.uniform(size=(2, 3, 3, 3)), rng.uniform(size=(2, 3, 3))
     background = rng.uniform(size=3)
     images, pixels = (rng.integers(0, n, 64).astype(np.int32) for n in (2, 9))
     rgb, drawn = stage.gather_rgb_on_random_background(
         *(rt.to_device(a) for a in (images_rgb, alpha, background, images, pixels)), 1, 2)
-    cover = alpha.reshape(2, -1)[images, pixels]
-    want_drawn = ref.ray_backgrounds(ref.random_backgrounds(64, 1, 2), cover, background).numpy()
-    want = (images_rgb.reshape(2, -1, 3)[images, pixels]
-            + (1 - cover[:, None]) * (want_drawn - background))
+    want_drawn = ref.random_backgrounds(64, 1, 2).numpy()
+    cover = alpha.reshape(2, -1)[images, pixels, None]
+    want = images_rgb.reshape(2, -1, 3)[images, pixels] + (1 - cover) * (want_drawn - background)
     return np.allclose(drawn.get(), want_drawn) and np.allclose(rgb.get(), want)
 
 
 @pytest.mark.parametrize("old,new,matches", [
     ("-(v - k.w) / k.y", "(v - k.w) / k.y", rays_match),                  # y not flipped
     ("fmin(fmin(x.s1, y.s1), z.s1)", "fmin(x.s1, y.s1)", clip_matches),   # z exit missing
-    ("(1 - a) * (behind - shared)", "(behind - shared)", backgrounds_match),  # no alpha
+    ("(1 - alpha[pixel]) * (drawn - shared)", "(drawn - shared)", backgrounds_match),  # no alpha
     ("philox_uniform(bits.z)", "philox_uniform(bits.y)", backgrounds_match),  # blue = green
-    ("(a > 0 && a < 1) ? shared : drawn", "drawn", backgrounds_match),  # silhouettes draw too
 ])
 def test_mutations_are_caught(rt, rng, old, new, matches):
     assert matches(rt, Rays(rt, "double"), rng)

@@ -182,14 +182,6 @@ def random_backgrounds(n_rays, seed, step):
     return philox_uniform(philox4x32_10(counter, philox_key(seed))[:, :3])
 
 
-def ray_backgrounds(drawn, cover, background):
-    """The background behind each training ray: its draw ``drawn`` [R, 3]
-    where its pixel's coverage ``cover`` [R] is 0 or 1, the data's
-    ``background`` [3] where the pixel is partly covered (0 < a < 1)."""
-    partly = torch.as_tensor((cover > 0) & (cover < 1))[:, None]
-    return torch.where(partly, torch.as_tensor(background, dtype=drawn.dtype), drawn)
-
-
 # -- sampling (kernels/sampling.cl) ----------------------------------------------
 
 

@@ -63,8 +63,7 @@ class TrainConfig:
     # on where the data's exposure may vary, else off (resolved_auto)
     appearance: str = "auto"
     # each training ray's pixel composited onto a random colour of its own
-    # (images with alpha; a partly covered pixel keeps the data's background),
-    # and rendered onto the same: on, off, or auto: on
+    # (images with alpha), and rendered onto the same: on, off, or auto: on
     # where the training images have transparent pixels, else off (resolved_auto)
     random_background: str = "auto"
     # weight of mip-NeRF 360's distortion loss (clnerf.stages.composite); 0: none
@@ -88,8 +87,7 @@ class Trainer:
     transform (:mod:`clnerf.stages.appearance`), trained by the same Adam
     after the field's parameters. With ``config.random_background`` "on",
     each training ray sees its pixel in front of a random colour and is
-    rendered onto the same (:meth:`Rays.gather_rgb_on_random_background`;
-    a partly covered pixel keeps the data's background).
+    rendered onto the same (:meth:`Rays.gather_rgb_on_random_background`).
     "auto" must have been resolved from the data first
     (:func:`resolved_auto`, as a Run does): a Trainer trains without
     transforms and on the data's background unless told "on".

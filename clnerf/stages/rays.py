@@ -122,8 +122,7 @@ class Rays(Stage):
         at counter (r, 0, step, stream)) and takes
         ``rgb[r] = c + (1 - a) (b_r - background)``, c and a its pixel's
         colour (composited onto ``background``) and coverage: the pixel
-        seen in front of b_r. A partly covered pixel (0 < a < 1) keeps
-        b_r = ``background`` (see rays.cl).
+        seen in front of b_r.
 
         images: real [N_img, H, W, 3]; alpha: real [N_img, H, W];
         background: real [3]; image_index, pixel_index: int32 [R].
