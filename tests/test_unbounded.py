@@ -131,16 +131,17 @@ def lego_like(size: int, n_views: int = 20):
 LEGO_BOX = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5)
 
 
-CPU_CACHE = 32 << 20  # what PoCL reports for the AMD EPYC here: 2^17 rows fit half
+CPU_CACHE = 32 << 20  # what PoCL reports for the AMD EPYC here: 2^18 rows fit it
 
 
 @pytest.mark.parametrize("size, cache, finest, table, grid, steps", [
     (100, None, 256, 17, 64, 512),      # the values tuned on lego 100x100
-    (200, None, 512, 18, 128, 512),
+    (200, None, 512, 18, 64, 512),
     (800, None, 2048, 19, 128, 1024),   # instant-ngp's for NeRF-synthetic
     (100, CPU_CACHE, 256, 17, 64, 512),
-    (200, CPU_CACHE, 512, 17, 64, 512),
-    (800, CPU_CACHE, 1024, 17, 64, 512),  # what the 2^17-row table holds
+    (200, CPU_CACHE, 512, 18, 64, 512),
+    (800, CPU_CACHE, 1024, 18, 64, 512),  # what the 2^18-row table holds
+    (800, 16 << 20, 1024, 17, 64, 512),   # half the cache: 2^17 rows
     (800, 1 << 20, 1024, 17, 64, 512),    # a core's L2: the table stays at 2^17
     (800, 256 << 20, 2048, 19, 128, 1024),  # a cache that holds the 2^19 rows
 ])

@@ -11,22 +11,28 @@ foreground, the box, is half of it) takes:
 
 - ``log2_table_size``: 17 up to a resolved level of 256 (tuned on lego
   100x100), one more per doubling above, at most 19 (instant-ngp's); on a
-  CPU device at most the size whose table (L 2^T F values) fits in half the
-  device's global-memory cache, but not below 2^17 (a runtime may report a
-  core's L2 there): PoCL reports the last-level cache, 32 MiB on the AMD
-  EPYC here, so 2^17 rows, 16 MiB. The table's random gathers then hit the
-  cache: on fern the step ran 1.27x the samples/s of the 2^19-row table;
+  CPU device at most the size whose table (L 2^T F float32 values) fits in
+  the device's global-memory cache, but not below 2^17 (a runtime may report
+  a core's L2 there): PoCL reports the last-level cache, 32 MiB on the AMD
+  EPYC here, so 2^18 rows (25 MB: the coarse levels are dense and smaller).
+  The table's random gathers then hit the cache: on fern the step ran 1.27x
+  the samples/s of the 2^19-row table, while lego 800x800 ran 2^18 rows at
+  the speed of 2^17 (13.8 and 13.5 steps/s) to 29.94 dB instead of 29.55
+  after 4000 steps;
 - ``max_resolution`` (finest hash level): what the images resolve, the power
   of two at or above 2 cells (two cells per pixel, the sampling theorem's
   factor), doubled for a contracted scene, within [128, 4096], but at most
   ``2^((T + 3) // 2)``, the finest level instant-ngp pairs with its table
   (2048 for 2^19 rows; 1024 for 2^17): a finer level in a small table is
   mostly hash collisions. 256 for lego 100x100 (the value tuned on it),
-  2048 at 800x800 (instant-ngp's) with a 2^19 table, 1024 with 2^17;
+  2048 at 800x800 (instant-ngp's) with a 2^19 table, 1024 with 2^17 or
+  2^18;
 - ``grid_resolution`` (occupancy cells per axis): 64 with a table of up to
-  2^17 rows, else 128 (instant-ngp's): on a contracted scene the grid spans
-  all of space and its updates evaluate the field on every occupied cell;
-  on fern 64^3 ran 1.6x the steps/s of 128^3;
+  2^18 rows, else 128 (instant-ngp's): its updates evaluate the field on
+  every occupied cell (on a contracted scene the grid spans all of space),
+  which on two CPU cores cost more than the samples the finer grid prunes:
+  on fern 64^3 ran 1.6x the steps/s of 128^3, on lego 800x800 (2^18 rows)
+  1.5x;
 - ``march_steps_per_diagonal``: the power of two at or above 4 cells, but
   at most half the finest level, within [512, 1024], so a march step stays
   near a pixel footprint and a finest cell (512 tuned on lego 100x100, 1024
@@ -117,12 +123,12 @@ def data_defaults(model: str, train, bounds: SceneBounds, cache_bytes: int | Non
     table = min(BASE_TABLE_LOG2 + doublings, MAX_TABLE_LOG2)
     if cache_bytes:
         row_bytes = model_config.n_levels * model_config.n_features * 4  # float32
-        fitting = (cache_bytes // 2 // row_bytes).bit_length() - 1
+        fitting = (cache_bytes // row_bytes).bit_length() - 1
         table = max(BASE_TABLE_LOG2, min(table, fitting))
     table = given.get("log2_table_size", table)
     finest = given.get("max_resolution", min(resolved, 1 << ((table + 3) // 2)))
     steps = int(np.clip(min(power_of_two_at_least(4 * cells), finest // 2),
                         MIN_STEPS, MAX_STEPS))
     return {"model_config": {"max_resolution": finest, "log2_table_size": table},
-            "grid_resolution": 64 if table <= BASE_TABLE_LOG2 else FINE_GRID_RESOLUTION,
+            "grid_resolution": 64 if table < MAX_TABLE_LOG2 else FINE_GRID_RESOLUTION,
             "march_steps_per_diagonal": steps}
