@@ -99,6 +99,24 @@ __kernel void field_head_forward(const int n_samples,
     }
 }
 
+/* Density alone (occupancy updates, density lattices): sigma of samples
+ * 16 b .. 16 b + count - 1, one work-item per block b.
+ * raw_density: real [NB, Fd, 16] blocked, raw density at feature 0;
+ * sigma: real [S] */
+__kernel void field_head_density_forward(const int n_samples,
+                                         __global const real *raw_density,
+                                         const int density_features,
+                                         const real density_bias,
+                                         __global real *sigma)
+{
+    const int b = get_global_id(0);
+    const int first = b * BLOCK;
+    if (first >= n_samples)
+        return;
+    const real16 x = vload16(density_features * b, raw_density);
+    store_lanes(density(x + density_bias), min(BLOCK, n_samples - first), sigma + first, 1);
+}
+
 /* The backward is two kernels, one work-item per block b < n_blocks writing
  * all 16 lanes; lanes of padding samples (16 b + l >= n_samples) get zero.
  * Split so that a model whose colour network reads the density features can

@@ -16,6 +16,11 @@ class HostField:
         self.view_dependent = view_dependent
         self.evaluated = 0  # samples evaluated in all
 
+    def density(self, positions, n):
+        x = from_blocked(positions.get(), n).astype(np.float64)
+        self.evaluated += n
+        return self.rt.to_device(self.sigma(x).astype(self.dtype))
+
     def forward(self, positions, directions, n):
         x = from_blocked(positions.get(), n).astype(np.float64)
         self.evaluated += n

@@ -120,6 +120,23 @@ class NGPField:
         return self.head.forward(self._geo, n, self._sigma[:n], self._rgb[:n],
                                  raw_colour=self._raw_colour)
 
+    def density(self, positions, n: int):
+        """Density alone of n samples: the hash encoding, the density network
+        and the density activation (the colour network, a third of the
+        field's forward work, is left out).
+
+        Args:
+            positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
+        Returns:
+            sigma real [n], owned by the field (overwrites what the last
+            forward saved for its backward).
+        """
+        self._grow(n)
+        encoded = self.encoding.forward(positions, self.table, n,
+                                        out=self._encoded[:n_blocks(n)])
+        return self.head.forward_density(self.density_net.forward(encoded, n), n,
+                                         self._sigma[:n])
+
     def backward(self, dsigma, drgb, n: int):
         """Parameter gradients from dsigma real [n] and drgb real [n, 3] of the
         last forward."""

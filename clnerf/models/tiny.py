@@ -91,6 +91,15 @@ class TinyField:
         self._raw = self.mlp.forward(encoded, n)
         return self.head.forward(self._raw, n, self._sigma[:n], self._rgb[:n])
 
+    def density(self, positions, n: int):
+        """Density alone of n samples (the one network computes the colour
+        too; only the density activation is applied). positions: real
+        [NB, 3, 16] blocked, in [-1, 1]^3. Returns sigma real [n], owned by
+        the field (overwrites what the last forward saved for its backward)."""
+        self._grow(n)
+        encoded = self.encoding.forward(positions, n, out=self._encoded[:n_blocks(n)])
+        return self.head.forward_density(self.mlp.forward(encoded, n), n, self._sigma[:n])
+
     def backward(self, dsigma, drgb, n: int):
         """Parameter gradients from dsigma real [n] and drgb real [n, 3] of
         the last forward (no gradient flows into the positions)."""

@@ -108,16 +108,13 @@ def density_lattice(field, lattice: Lattice, aabb, occupied, contraction: bool =
     box ``aabb``, contracted beyond it with ``contraction``; None: every
     cell; :func:`lattice_in_occupied`), 0 at the others.
 
-    ``field.forward(positions, directions, n)`` takes blocked positions
-    real [NB, 3, 16] in field coordinates; it runs on LATTICE_CHUNK points
-    at a time.
+    ``field.density(positions, n)`` takes blocked positions real
+    [NB, 3, 16] in field coordinates; it runs on LATTICE_CHUNK points at a
+    time.
     """
     rt, dtype = field.rt, field.dtype
     evaluated = lattice_in_occupied(lattice, aabb, occupied, contraction)
     sigma = np.zeros(lattice.shape, np.float32)
-    up = np.zeros((LATTICE_CHUNK, 3), dtype)
-    up[:, 2] = 1  # the density does not depend on the direction
-    directions = rt.to_device(to_blocked(up))
     with tqdm(total=evaluated.size, unit="point", unit_scale=True, disable=not progress,
               leave=False, desc="density lattice") as bar:
         for start in range(0, evaluated.size, LATTICE_CHUNK):
@@ -128,7 +125,7 @@ def density_lattice(field, lattice: Lattice, aabb, occupied, contraction: bool =
             # positions: real [NB, 3, 16], field coordinates
             f = field_coordinates(world, aabb, contraction).astype(dtype)
             positions = rt.to_device(to_blocked(f))
-            values, _ = field.forward(positions, directions[:positions.shape[0]], n)
+            values = field.density(positions, n)
             sigma.reshape(-1)[points] = values[:n].get()
             bar.update(n)
     return sigma

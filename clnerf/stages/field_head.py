@@ -62,6 +62,7 @@ class FieldHead(Stage):
         self.density = density
         self.density_bias = self.dtype.type(density_bias)
         self._forward = self.kernel("field_head_forward")
+        self._density_forward = self.kernel("field_head_density_forward")
         self._density_backward = self.kernel("field_head_density_backward")
         self._colour_backward = self.kernel("field_head_colour_backward")
 
@@ -96,6 +97,26 @@ class FieldHead(Stage):
         self.rt.launch(self._forward, raw.shape[0], LOCAL_SIZE, n_samples, raw, raw.shape[1],
                        colour, colour.shape[1], offset, self.density_bias, sigma, rgb)
         return sigma, rgb
+
+    def forward_density(self, raw, n_samples: int, sigma=None):
+        """Enqueue the density alone: ``sigma_n = density(x_n + density_bias)``
+        of the first ``n_samples`` samples (what an occupancy update or a
+        density lattice needs; no colour is computed).
+
+        Args:
+            raw: real [NB, F, 16] blocked, feature 0 the raw density.
+            n_samples: S, the number of real (not padding) samples.
+            sigma: optional output buffer real [S].
+
+        Returns:
+            sigma real [S].
+        """
+        self._check_raw(raw, n_samples)
+        sigma = output(self.rt, sigma, (n_samples,), self.dtype, "sigma")
+        # raw: real [NB, F, 16] -> sigma: real [S]; one work-item per block
+        self.rt.launch(self._density_forward, raw.shape[0], LOCAL_SIZE, n_samples, raw,
+                       raw.shape[1], self.density_bias, sigma)
+        return sigma
 
     def backward(self, raw, dsigma, drgb, draw=None):
         """Enqueue the gradient with respect to the 4-feature ``raw``.

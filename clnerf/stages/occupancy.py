@@ -123,21 +123,16 @@ class OccupancyGrid(Stage):
         self._picked = rt.empty(1, np.int32)
         # partial sums: real [REDUCE_GROUPS]
         self._partials = rt.empty(REDUCE_GROUPS, self.dtype)
-        # the field's inputs: real [NB, 3, 16], NB = ceil(chunk / 16); directions +z
-        # (the density does not depend on them)
-        blocks = n_blocks(chunk)
-        self._positions = rt.empty((blocks, 3, BLOCK), self.dtype)
-        up = np.zeros((blocks, 3, BLOCK), self.dtype)
-        up[:, 2] = 1
-        self._directions = rt.to_device(up)
+        # the field's input: real [NB, 3, 16], NB = ceil(chunk / 16)
+        self._positions = rt.empty((n_blocks(chunk), 3, BLOCK), self.dtype)
         self._sampler = Sampler(rt, self.dtype)
         self._n_picked = None  # the next update's pick count on its way, once an update made it
 
     def update(self, field):
         """Refresh the grid from ``field`` (see the module docstring).
 
-        ``field.forward(positions, directions, n) -> (sigma real [n], rgb)``
-        with blocked positions real [NB, 3, 16] in [-1, 1]^3; the update
+        ``field.density(positions, n) -> sigma real [n]`` with blocked
+        positions real [NB, 3, 16] in [-1, 1]^3; the update
         calls it chunk by chunk, so call this between training steps (it
         overwrites what the field saved for its backward). Waits for the
         number of cells the last update picked for it as it ended (the
@@ -210,7 +205,7 @@ class OccupancyGrid(Stage):
                        np.int32(first), np.int32(n), np.int32(blocks * BLOCK),
                        np.int32(self.resolution), self.dtype.type(2 / self.resolution),
                        philox_key(self.seed), np.uint32(self.updates), self._cells, positions)
-        sigma, _ = field.forward(positions, self._directions[:blocks], n)
+        sigma = field.density(positions, n)
         self.rt.launch(self.kernel("occupancy_decay_max"), n, LOCAL_SIZE, np.int32(first),
                        np.int32(n), self.dtype.type(self.decay), self._cells, sigma,
                        self.density)
