@@ -28,19 +28,22 @@ foreground, the box, is half of it) takes:
   2048 at 800x800 (instant-ngp's) with a 2^19 table, 1024 with 2^17 or
   2^18;
 - ``grid_resolution`` (occupancy cells per axis): 64 with a table of up to
-  2^18 rows, else 128 (instant-ngp's): its updates evaluate the field on
+  2^18 rows, else 128 (instant-ngp's): its updates evaluate the density on
   every occupied cell (on a contracted scene the grid spans all of space),
   which on two CPU cores cost more than the samples the finer grid prunes:
-  on fern 64^3 ran 1.6x the steps/s of 128^3, on lego 800x800 (2^18 rows)
-  1.5x;
+  on fern 64^3 ran 1.6x the steps/s of 128^3; on lego 800x800 (2^18 rows,
+  the updates evaluating the density alone) 1.18x, where 128^3 gave +0.3 dB
+  at equal steps (30.23 against 29.94 after 4000), about what 18% more
+  steps give there;
 - ``march_steps_per_diagonal``: the power of two at or above 4 cells, but
   at most half the finest level, within [512, 1024], so a march step stays
   near a pixel footprint and a finest cell (512 tuned on lego 100x100, 1024
   instant-ngp's sqrt(3)/1024 of its unit cube with its 2048 level).
 
-Five minutes of training on two CPU cores with the table cap, against the
-settings from the footprint alone: fern 504x378 23.7 against 22.9 dB, lego
-800x800 28.8 against 27.6 dB (README). Model tiny (no grid) keeps its own
+Five minutes of training on two CPU cores with a table within the cache,
+against the settings from the footprint alone (2^19 rows, 2048, 128^3):
+fern 504x378 23.7 against 22.9 dB, lego 800x800 28.8 against 27.6 dB (the
+cap was half the cache then; README). Model tiny (no grid) keeps its own
 settings. Whatever a config file or an option sets wins over these, and the
 other settings follow what it sets (a table size set by hand bounds the
 finest level derived for it).
@@ -56,7 +59,7 @@ from ..models.renderer import SceneBounds
 
 MIN_MAX_RESOLUTION, MAX_MAX_RESOLUTION = 128, 4096
 BASE_TABLE_LOG2, BASE_TABLE_RESOLUTION, MAX_TABLE_LOG2 = 17, 256, 19
-FINE_GRID_RESOLUTION = 128
+COARSE_GRID_RESOLUTION, FINE_GRID_RESOLUTION = 64, 128  # occupancy cells per axis
 MIN_STEPS, MAX_STEPS = 512, 1024
 
 
@@ -130,5 +133,6 @@ def data_defaults(model: str, train, bounds: SceneBounds, cache_bytes: int | Non
     steps = int(np.clip(min(power_of_two_at_least(4 * cells), finest // 2),
                         MIN_STEPS, MAX_STEPS))
     return {"model_config": {"max_resolution": finest, "log2_table_size": table},
-            "grid_resolution": 64 if table < MAX_TABLE_LOG2 else FINE_GRID_RESOLUTION,
+            "grid_resolution": (COARSE_GRID_RESOLUTION if table < MAX_TABLE_LOG2
+                                else FINE_GRID_RESOLUTION),
             "march_steps_per_diagonal": steps}
