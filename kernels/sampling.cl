@@ -11,7 +11,9 @@
  *   scan_write_starts        each work-group scans its counts again, offset
  *                            by its block start;
  *   stratified_samples       the intervals [t_start, t_end] and ray indices;
- *   sample_points            positions and directions in the blocked layout.
+ *   sample_points            positions and directions in the blocked layout;
+ *   cut_counts, cut_samples  a marched batch cut behind its opaque fronts
+ *                            (training; see the section at the end).
  * The scan kernels run with local size SCAN_GROUP (a build define).
  */
 
@@ -436,6 +438,18 @@ __kernel void march_counts(MARCH_ARGS, __global int* packed_info)
                                          blocks, false, 0, 0, 0, 0);
 }
 
+/* The slots below `capacity` that ray `ray` keeps of its packed (start,
+ * count) = packed_info[ray] (its nearest samples; none if it starts past
+ * them); its count is rewritten to that where capped. */
+inline int room_below(const int ray, const int capacity, __global int* packed_info)
+{
+    const int2 packed = vload2(ray, packed_info);
+    const int room = clamp(capacity - packed.s0, 0, packed.s1);
+    if (room < packed.s1)
+        packed_info[2 * ray + 1] = room;
+    return room;
+}
+
 /* The same march again, writing the samples into the slots of the scan.
  * Slots stop at the capacity C: a ray whose samples would pass it keeps
  * only those below it (its nearest), later rays keep none, its count is
@@ -451,16 +465,79 @@ __kernel void march_samples(MARCH_ARGS, const int capacity, __global int* packed
         return;
     if (ray == 0)
         total[0] = min(total[0], capacity);
-    const int2 packed = vload2(ray, packed_info);
-    const int room = clamp(capacity - packed.s0, 0, packed.s1);
-    if (room < packed.s1)
-        packed_info[2 * ray + 1] = room;
+    const int room = room_below(ray, capacity, packed_info);
     if (room == 0)
         return;
     const March m = MARCH_OF_ARGS;
     const real t0 = march_start(ray, origins, directions, t_near[ray], &m, jitter, key,
                                 rng_step);
     const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
-    march_ray(ray, &r, t0, t_far[ray], room, &m, cells, blocks, true, packed.s0, t_starts,
-              t_ends, ray_indices);
+    march_ray(ray, &r, t0, t_far[ray], room, &m, cells, blocks, true, packed_info[2 * ray],
+              t_starts, t_ends, ray_indices);
+}
+
+/* ---- cutting a marched batch behind its opaque fronts (training) --------
+ *
+ * Sample s of a ray has the transmittance T_s = exp(-tau_s) in front of it,
+ * tau_s = sum over the ray's earlier samples q of sigma_q (t_end_q -
+ * t_start_q). Its weight in the ray's colour is at most T_s, and so are its
+ * own gradient and the share of its ray's loss it passes on: once T_s <
+ * exp(-tau_cut) the network's forward and backward on it buy nothing the
+ * colour can show (instant-NGP leaves such samples out of training the
+ * same way). T falls monotonically along a ray, so a ray keeps a prefix:
+ *   cut_counts    kept_r = the number of samples with tau_s < tau_cut;
+ *   (scan)        starts of the kept samples, their total K;
+ *   cut_samples   the kept samples copied, packed, capped at C slots like
+ *                 march_samples (a ray that would pass slot C keeps those
+ *                 below it, later rays none; total[0] = min(K, C)).
+ * A NaN or infinite density ends its ray's kept prefix after that sample. */
+
+/* The count column of cut_info: each ray's samples in front of tau_cut.
+ * packed_info: int32 [R, 2] (start, count) of the marched samples; t_starts,
+ * t_ends, sigma: real [>= S]; cut_info: int32 [R, 2], count written. */
+__kernel void cut_counts(const int n_rays, const real tau_cut,
+                         __global const int* packed_info,
+                         __global const real* t_starts, __global const real* t_ends,
+                         __global const real* sigma, __global int* cut_info)
+{
+    const int ray = get_global_id(0);
+    if (ray >= n_rays)
+        return;
+    const int2 packed = vload2(ray, packed_info);
+    real tau = 0;
+    int kept = 0;
+    while (kept < packed.s1 && tau < tau_cut) {
+        const int s = packed.s0 + kept;
+        tau += sigma[s] * (t_ends[s] - t_starts[s]);
+        ++kept;
+    }
+    cut_info[2 * ray + 1] = kept;
+}
+
+/* The kept samples of each ray at their packed slots, capped at capacity.
+ * packed_info, t_starts, t_ends, ray_indices: the marched samples (int32
+ * [R, 2], real [>= S], real [>= S], int32 [>= S]); kept_total: int32 [1],
+ * K from the scan; cut_info: int32 [R, 2] (start, count) after the scan,
+ * counts rewritten where capped; cut_t_starts, cut_t_ends: real [C];
+ * cut_ray_indices: int32 [C]; cut_total: int32 [1] = min(K, C). */
+__kernel void cut_samples(const int n_rays, const int capacity,
+                          __global const int* packed_info,
+                          __global const real* t_starts, __global const real* t_ends,
+                          __global const int* ray_indices, __global const int* kept_total,
+                          __global int* cut_info, __global real* cut_t_starts,
+                          __global real* cut_t_ends, __global int* cut_ray_indices,
+                          __global int* cut_total)
+{
+    const int ray = get_global_id(0);
+    if (ray >= n_rays)
+        return;
+    if (ray == 0)
+        cut_total[0] = min(kept_total[0], capacity);
+    const int room = room_below(ray, capacity, cut_info);
+    const int first = packed_info[2 * ray], start = cut_info[2 * ray];
+    for (int k = 0; k < room; ++k) {
+        cut_t_starts[start + k] = t_starts[first + k];
+        cut_t_ends[start + k] = t_ends[first + k];
+        cut_ray_indices[start + k] = ray_indices[first + k];
+    }
 }

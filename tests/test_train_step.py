@@ -1,10 +1,12 @@
 """End to end without torch: the pure-kernel training step learns."""
 
 import numpy as np
+import pytest
 import pyopencl.array as cla
 
 from clnerf.data import load_dataset
 from clnerf.models.renderer import SceneBounds
+from clnerf.run import step as step_module
 from clnerf.run.step import TrainConfig, Trainer
 from clnerf.runtime import PendingRead, Runtime
 
@@ -24,19 +26,25 @@ def test_fifty_kernel_steps_reduce_the_loss(rt):
     assert last < 0.6 * first, (first, last)
 
 
-def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch):
+@pytest.mark.parametrize("cut", [True, False])
+def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch, cut):
     """No host read in the steady-state step (issue 15): with the ngp recipe
-    (occupancy grid, marching, adapted batch; grid updates every 4 steps),
-    16 steps after a warm-up make no blocking read and never finish the
-    queue; each enqueues one read without waiting (the next step's sample
-    total), each grid update one more (the next update's cell count), and a
+    (occupancy grid, marching, samples cut behind opaque fronts, adapted
+    batch; grid updates every 4 steps), 16 steps after a warm-up make no
+    blocking read and never finish the queue; each enqueues two reads
+    without waiting (the next step's marched total, its own cut's kept
+    count), each grid update one more (the next update's cell count), and a
     step waits only for reads an earlier step enqueued, which the device
-    reaches before that earlier step's network work."""
+    reaches before that earlier step's network work. Without a cut (a scene
+    that keeps most of its samples is cut only every CUT_RECHECK steps; here
+    every step is cut, or none) a step enqueues and waits for one read."""
     scene = load_dataset(None, progress=False)
     bounds = SceneBounds(tuple(scene.aabb_min) + tuple(scene.aabb_max), scene.near, scene.far)
     config = TrainConfig.for_model("ngp", batch_rays=512, target_samples=1 << 13,
                                    grid_resolution=32, grid_update_every=4,
                                    model_config={"log2_table_size": 12, "n_levels": 4})
+    monkeypatch.setattr(step_module, "CUT_PAYS", 1.0 if cut else 0.0)
+    monkeypatch.setattr(step_module, "CUT_RECHECK", 10**9)  # step 0 is still cut
     trainer = Trainer(rt, scene.train, bounds, scene.background, config)
     for _ in range(12):  # past the grid's warm-up; the buffers have grown
         trainer.step()
@@ -74,8 +82,12 @@ def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch):
     waits = [e for e in events if e[0] == "wait"]
     assert len(events) == len(reads) + len(waits), events  # nothing else
     updates = sum(1 for s in range(first, first + steps) if s % config.grid_update_every == 0)
-    assert len(reads) == steps + updates == 20, events
+    assert config.cut_transmittance > 0
+    per_step = 2 if cut else 1
+    assert trainer.cuts == (12 + steps if cut else 1), trainer.cuts
+    assert len(reads) == per_step * steps + updates == (36 if cut else 20), events
     assert all(step > enqueued_in for _, step, enqueued_in in waits), waits
-    assert len(waits) == steps + updates, waits
+    assert len(waits) == per_step * steps + updates, waits
+    assert trainer.cut_overflows == 0
     loss, _ = trainer.last_loss()
     assert np.isfinite(loss)

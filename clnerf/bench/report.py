@@ -130,7 +130,9 @@ def step_markdown(entry: dict) -> list[str]:
     head = [f"### One training step of {entry['model']} ({entry['dataset']} "
             f"{entry['height']}x{entry['width']}, {entry['dtype']})", "",
             f"Mean of {entry['steps']} steps after {entry['warmup_steps']}: "
-            f"{entry['rays_per_step']} rays, {entry['samples_per_step']:.0f} network samples, "
+            f"{entry['rays_per_step']} rays, {entry['samples_per_step']:.0f} network samples"
+            + (f" (cut from {entry['marched_per_step']:.0f} marched)"
+               if entry.get("marched_per_step") else "") + ", "
             f"{entry['wall_ms']:.1f} ms wall ({entry['samples_per_s'] / 1e3:.0f}k samples/s): "
             f"kernels {entry['kernel_ms']:.1f} ms, device waiting for the host "
             f"{entry['idle_ms']:.1f} ms ({100 * entry['idle_ms'] / entry['wall_ms']:.1f}%).", ""]

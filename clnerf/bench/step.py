@@ -19,7 +19,10 @@ start``. Per step:
 Rates, where a stage has a work model: ``mlp`` counts flops (2 per
 multiply-add; a backward counts twice its forward: dW and dx), against the
 float32 FMA ceiling; ``encoding_hash`` counts the table values it gathers
-(forward) and scatters (backward), against the copy ceiling.
+(forward) and scatters (backward), against the copy ceiling. Both count
+the density pass over every marched sample of a step whose batch is cut
+behind its opaque fronts (``TrainConfig.cut_transmittance``) besides the
+network samples' forward and backward.
 """
 
 from __future__ import annotations
@@ -56,19 +59,25 @@ def _parts(field, kind) -> list:
     return [part for part in vars(field).values() if isinstance(part, kind)]
 
 
+def forward_flops(networks) -> float:
+    """Flops of one sample through the forward of ``networks`` (MLPs)."""
+    return sum(2.0 * (i + s) * o for net in networks for i, s, o in net.config.layer_sizes())
+
+
 def work_per_sample(field, itemsize: int) -> dict:
     """stage -> (metric, work of one network sample through forward and
-    backward): mlp flops, encoding_hash bytes of table values moved."""
+    backward, work of one marched sample through the density pass of a cut:
+    the hash encoding and ``field.DENSITY_NETWORKS`` forward): mlp flops,
+    encoding_hash bytes of table values moved."""
     work = {}
     networks = _parts(field, MLP)
     if networks:
-        forward = sum(2.0 * (i + s) * o for net in networks
-                      for i, s, o in net.config.layer_sizes())
-        work["mlp"] = ("gflops", 3.0 * forward)
+        density = [getattr(field, name) for name in field.DENSITY_NETWORKS]
+        work["mlp"] = ("gflops", 3.0 * forward_flops(networks), forward_flops(density))
     encodings = _parts(field, HashEncoding)
     if encodings:
         values = sum(e.config.n_levels * 8 * e.config.n_features for e in encodings)
-        work["encoding_hash"] = ("gbps", 2.0 * values * itemsize)
+        work["encoding_hash"] = ("gbps", 2.0 * values * itemsize, values * itemsize)
     return work
 
 
@@ -86,7 +95,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     for _ in range(warmup):
         trainer.step()
     rt.finish()
-    samples_before = trainer.samples_seen
+    samples_before, marched_before = trainer.samples_seen, trainer.samples_marched
     start = time.perf_counter()
     with rt.recording() as events:
         for _ in range(plan.steps):
@@ -94,6 +103,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
         rt.finish()
     wall = time.perf_counter() - start
     samples = (trainer.samples_seen - samples_before) / plan.steps
+    marched = (trainer.samples_marched - marched_before) / plan.steps  # by cut density passes
     seconds: dict[str, float] = defaultdict(float)
     launches: dict[str, int] = defaultdict(int)
     kernels: dict[str, set] = defaultdict(set)
@@ -110,15 +120,16 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
         entry = {"stage": stage, "ms": 1e3 * seconds[stage], "share": seconds[stage] / wall_s,
                  "launches": launches[stage] / plan.steps, "kernels": sorted(kernels[stage])}
         if stage in work:
-            metric, per_sample = work[stage]
-            rate = per_sample * samples / seconds[stage] * 1e-9
+            metric, per_sample, per_marched = work[stage]
+            rate = (per_sample * samples + per_marched * marched) / seconds[stage] * 1e-9
             entry.update(metric=metric, rate=rate,
                          fraction_of_ceiling=rate / ceiling[metric] if ceiling[metric] else None)
         stages.append(entry)
     return {"model": model, "dataset": dataset.name, "height": dataset.height,
             "width": dataset.width, "dtype": config.dtype, "warmup_steps": warmup,
             "steps": plan.steps, "rays_per_step": trainer.batch_rays,
-            "samples_per_step": samples, "samples_per_s": samples / wall_s,
+            "samples_per_step": samples, "marched_per_step": marched,
+            "samples_per_s": samples / wall_s,
             "wall_ms": 1e3 * wall_s, "kernel_ms": 1e3 * kernel_s,
             "idle_ms": 1e3 * (wall_s - kernel_s), "stages": stages}
 

@@ -30,7 +30,7 @@ from .checks import refuse_invalid
 # fastest with on 100x100 lego on two cores (the README has the figures).
 NGP_TRAINING = dict(batch_rays=2048, n_samples=32, lr=1e-2, lr_final=1e-3, decay_steps=2000,
                     adam_eps=1e-15, adam_beta2=0.99, grid_resolution=64,
-                    grid_update_every=16, target_samples=1 << 16)
+                    grid_update_every=16, target_samples=1 << 16, cut_transmittance=1e-4)
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,8 @@ class NGPConfig:
 
 class NGPField:
     """Hash grid -> density MLP -> colour MLP on SH directions, forward and backward."""
+
+    DENSITY_NETWORKS = ("density_net",)  # the networks density() runs
 
     def __init__(self, rt, dtype, config: NGPConfig, seed: int = 0):
         self.config = config

@@ -203,22 +203,50 @@ class Renderer:
         """
         return self.render(self.march(origins, directions, seed, step, jitter), background)
 
+    def cut_behind(self, batch: "RayBatch", transmittance: float, slots: int):
+        """Leave the samples behind its rays' opaque fronts out of a marched
+        batch (training): the field's density alone over its marched samples
+        (:meth:`evaluated_slots`), then :meth:`Sampler.cut` keeps each ray's
+        samples in front of the point where its transmittance falls below
+        ``transmittance``, in at most ``slots`` slots (rounded up to a
+        multiple of 16, at most the marched slots; a ray that would pass
+        them keeps its nearest samples below, later rays none). The batch
+        then renders those (:meth:`render` runs the network over the slots);
+        the number kept, uncapped, starts on its way to the host
+        (``batch.kept``, a PendingRead of int32 [1])."""
+        marched = self.evaluated_slots(batch)
+        s = batch.buffers
+        slots = min(marched, max(BLOCK, -(-slots // BLOCK) * BLOCK))
+        positions, _ = self._positions(s.samples.first(marched), batch)
+        sigma = self.field.density(positions, marched)
+        batch.samples = self.sampler.cut(s.samples.first(marched), sigma, transmittance,
+                                         s.cut_samples(slots), s.kept_total)
+        batch.marched, batch.slots = marched, slots
+        batch.kept = self.rt.read_later(s.kept_total)
+
+    def _positions(self, samples: PackedSamples, batch: "RayBatch"):
+        """The field's inputs for ``samples`` of ``batch`` (their capacity n
+        slots): positions and directions real [ceil(n / 16), 3, 16]."""
+        capacity = batch.buffers.capacity
+        if self._points is None or self._points[0].shape[0] < n_blocks(capacity):
+            self._network_buffers(capacity)
+        blocks = n_blocks(samples.t_starts.shape[0])
+        return self.sampler.points(samples, batch.origins, batch.directions, self.bounds.aabb,
+                                   out=(self._points[0][:blocks], self._points[1][:blocks]))
+
     def render(self, batch: "RayBatch", background):
-        """Colour, opacity and depth of a marched batch (see :meth:`forward`):
+        """Colour, opacity and depth of a marched batch (see :meth:`forward`;
+        of the samples :meth:`cut_behind` kept, if it cut the batch):
         midpoints, field, compositing over :meth:`evaluated_slots` slots."""
         n = self.evaluated_slots(batch)
         s = batch.buffers
-        if self._points is None or self._points[0].shape[0] < n_blocks(s.capacity):
-            self._network_buffers(s.capacity)
-        blocks = n_blocks(n)
-        positions, sample_directions = self.sampler.points(
-            s.samples.first(n), batch.origins, batch.directions, self.bounds.aabb,
-            out=(self._points[0][:blocks], self._points[1][:blocks]))
+        samples = (s.samples if batch.samples is None else batch.samples).first(n)
+        positions, sample_directions = self._positions(samples, batch)
         sigma, rgb = self.field.forward(positions, sample_directions, n)
         self.n_evaluated = n
         self.samples_rendered += n
         self._rendered = s
-        self._saved = (sigma, rgb, s.samples.t_starts, s.samples.t_ends, s.samples.packed_info,
+        self._saved = (sigma, rgb, samples.t_starts, samples.t_ends, samples.packed_info,
                        background)
         color, opacity, depth = self.composite.forward(*self._saved, out=s.outputs)
         if self._held_out is not None:
@@ -279,6 +307,15 @@ class BatchBuffers:
         """Sample buffers of C = capacity slots (the old samples are dropped)."""
         self.samples = PackedSamples.empty(self.rt, self.n_rays, capacity, self.dtype)
         self.capacity = capacity
+        self._cut = None
+        self.kept_total = self.rt.empty(1, np.int32)  # int32 [1]: K of the last cut
+
+    def cut_samples(self, slots: int) -> PackedSamples:
+        """The packed samples a cut of this batch keeps, ``slots`` of them
+        (<= the capacity), in buffers kept for the next cuts."""
+        if self._cut is None:
+            self._cut = PackedSamples.empty(self.rt, self.n_rays, self.capacity, self.dtype)
+        return self._cut.first(slots)
 
 
 @dataclass
@@ -293,6 +330,9 @@ class RayBatch:
     buffers: BatchBuffers
     total: PendingRead | None = None  # the marched total on its way (with a grid)
     slots: int | None = None  # what evaluated_slots made of it
+    samples: PackedSamples | None = None  # what cut_behind kept (None: the marched ones)
+    marched: int | None = None  # the marched slots, once cut_behind cut them to `slots`
+    kept: PendingRead | None = None  # the number cut_behind kept, on its way
 
 
 def balanced_chunk(n: int, chunk: int) -> int:

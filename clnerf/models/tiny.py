@@ -53,6 +53,8 @@ class TinyConfig:
 class TinyField:
     """Frequency encoding -> MLP -> (sigma, rgb), forward and backward."""
 
+    DENSITY_NETWORKS = ("mlp",)  # the networks density() runs
+
     def __init__(self, rt, dtype, config: TinyConfig, seed: int = 0):
         self.config = config
         self.encoding = FrequencyEncoding(rt, dtype, config.pos_freqs, include_input=True)

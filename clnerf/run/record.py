@@ -147,6 +147,7 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
     "appearance": one_of(SWITCH_CHOICES),
     "random_background": one_of(SWITCH_CHOICES),
     "distortion": NON_NEGATIVE,
+    "cut_transmittance": number("a number in [0, 1)", lambda value: 0 <= value < 1),
     "target_samples": integer(0),
     "max_batch_rays": integer(1),
     "seed": integer(0, MAX_SEED),
@@ -156,7 +157,8 @@ TRAIN_CONFIG_RULES = {  # one per TrainConfig field (tests/test_bad_input.py che
 TRAIN_CONFIG_BEFORE = {"appearance": "off",  # no colour transforms
                        "decay": "steps",  # over decay_steps
                        "random_background": "off",  # the data's background
-                       "distortion": 0.0}  # no distortion loss
+                       "distortion": 0.0,  # no distortion loss
+                       "cut_transmittance": 0.0}  # every marched sample trained
 CAMERA_RULES = {"up": vector(3, FINITE), "centre": vector(3, FINITE), "radius": POSITIVE,
                 "elevation_deg": number("a number in [-90, 90]", lambda value: abs(value) <= 90),
                 "intrinsics": vector(4, FINITE), "height": integer(1), "width": integer(1),
@@ -169,7 +171,10 @@ SCENE_RULES = {"aabb": vector(6, FINITE), "near": NON_NEGATIVE, "far": POSITIVE,
                "camera": fields(CAMERA_RULES)}
 DATA_RULES = {"path": optional(text), "downscale": integer(1), "background": COLOUR}
 PROGRESS_RULES = {"step": integer(0), "train_seconds": NON_NEGATIVE, "next_eval_s": POSITIVE,
-                  "batch_rays": integer(1), "samples_per_ray": NON_NEGATIVE}
+                  "batch_rays": integer(1), "samples_per_ray": NON_NEGATIVE,
+                  "kept_share": number("a number in (0, 1]", lambda value: 0 < value <= 1)}
+# what a run record written before a progress field existed means by its absence
+PROGRESS_BEFORE = {"kept_share": 1.0}  # no estimate yet: the next cut has room for all
 
 
 CONFIG_DATA_RULES = {"path": optional(text), "downscale": integer(1), "background": COLOUR}
@@ -214,6 +219,9 @@ def check_run_record(run, source) -> None:
     """Raise DataError naming the first field of the run record ``run`` (read
     from the file ``source``) that a command could not use as it is."""
     where = f"{source}: run"
+    if isinstance(run, dict):
+        for key, value in PROGRESS_BEFORE.items():
+            run.setdefault(key, value)
     fields(PROGRESS_RULES)(run, where)
     model_config_from(run, train_config_from(run, source), source)
     fields(DATA_RULES)(run.get("data"), f"{where}.data")

@@ -15,6 +15,7 @@ empties the queue.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,6 +69,9 @@ class TrainConfig:
     random_background: str = "auto"
     # weight of mip-NeRF 360's distortion loss (clnerf.stages.composite); 0: none
     distortion: float = 0.0
+    # with a grid: train only the samples in front of the point where a ray's
+    # transmittance falls below this (Renderer.cut_behind); 0: every marched sample
+    cut_transmittance: float = 0.0
     target_samples: int = 0  # adapt rays per step to about this many samples; 0: fixed
     max_batch_rays: int = 1 << 15  # upper bound of the adapted rays per step
     seed: int = 0  # parameter initialisation and ray/sample draws
@@ -141,7 +145,11 @@ class Trainer:
             self.alpha = rt.to_device(train.alpha.astype(dtype))
         self.step_count = 0
         self.samples_seen = 0  # network samples of all steps (forward, backward, Adam)
+        self.samples_marched = 0  # marched samples of all cut steps (the density pass)
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
+        self.kept_share = 1.0  # of the marched samples, by the last cut (1: none yet)
+        self.cuts = 0  # steps whose batch was cut
+        self.cut_overflows = 0  # cuts whose kept samples did not all fit their slots
         self._loss = rt.zeros(2, dtype)  # real [2] (loss, mse)
         self.batch_rays = config.batch_rays  # rays of the next step
         self._slots = [None, None]  # the StepBuffers of even and odd steps
@@ -186,16 +194,24 @@ class Trainer:
         "budget", no faster than over decay_steps; None: over decay_steps).
         It waits only for the sample total of its own rays, marched and sent
         on its way during the step before (the first step of a Trainer
-        marches its own), then marches the next step's rays ahead of its own
-        network work: the queue it leaves holds a whole step. The occupancy
-        grid's update at step s serves the marches of steps s + 1 on."""
+        marches its own), and, cutting its batch behind the rays' opaque
+        fronts (``cut_transmittance``), for the number the step before's cut
+        kept (which sizes this one's: :meth:`_cut`); then it marches the next
+        step's rays ahead of its own network work: the queue it leaves holds
+        a whole step. The occupancy grid's update at step s serves the
+        marches of steps s + 1 on."""
         cfg = self.config
         if self._next is None:
             self._next = self._start_batch(self.step_count)
-        batch = self._current = self._next
+        previous, batch = self._current, self._next
+        self._current = batch
         n = self.renderer.evaluated_slots(batch.rays)
         if self.grid is not None and self.step_count % cfg.grid_update_every == 0:
             self.grid.update(self.field)
+        if self.grid is not None and cfg.cut_transmittance:
+            self._learn_kept_share(previous)
+            if self.kept_share <= CUT_PAYS or self.step_count % CUT_RECHECK == 0:
+                n = self._cut(batch.rays)
         if self.grid is not None and cfg.target_samples:
             self.batch_rays, self.samples_per_ray = adapted_batch_rays(
                 cfg, batch.buffers.batch_rays, self.samples_per_ray, n)
@@ -217,12 +233,47 @@ class Trainer:
         self.rt.flush()
         self.step_count += 1
 
+    def _learn_kept_share(self, previous):
+        """The share of its marched samples the cut of the step before
+        (``previous``, a StepBatch or None) kept, if it was cut: read a step
+        late (it was sent before that step's network work). A cut that
+        overflowed its slots (its last rays lost samples) is counted in
+        ``cut_overflows``."""
+        if previous is not None and previous.rays.kept is not None:
+            kept = int(previous.rays.kept.result()[0])
+            self.cut_overflows += kept > previous.rays.slots
+            self.kept_share = kept_share(kept, previous.rays.marched)
+
+    def _cut(self, rays) -> int:
+        """Cut the marched ``rays`` behind their opaque fronts
+        (:meth:`Renderer.cut_behind`) into CUT_ROOM times the slots the last
+        kept share asks for; returns the slots the network runs over. A
+        scene that keeps more than CUT_PAYS of its samples (a fog the grid
+        cannot prune, as in fern) is cut only every CUT_RECHECK steps, to
+        see whether that changed: there the density pass costs more than it
+        saves."""
+        self.cuts += 1
+        marched = self.renderer.evaluated_slots(rays)
+        self.samples_marched += marched
+        self.renderer.cut_behind(rays, self.config.cut_transmittance,
+                                 math.ceil(CUT_ROOM * self.kept_share * marched))
+        return rays.slots
+
     def progress(self) -> dict:
         """What resuming needs beyond the arrays (JSON-able): the step (which
-        also keys every random draw), the adapted rays per step and the
-        running mean of samples per ray that adapts them."""
+        also keys every random draw), the adapted rays per step, the running
+        mean of samples per ray that adapts them, and the share of the
+        marched samples the last cut kept (which sizes the next one)."""
         return {"step": self.step_count, "batch_rays": self.batch_rays,
-                "samples_per_ray": self.samples_per_ray}
+                "samples_per_ray": self.samples_per_ray, "kept_share": self._next_kept_share()}
+
+    def _next_kept_share(self) -> float:
+        """The kept share the next step's cut is sized by: that of this
+        step's cut (waits for its count), else the last one known."""
+        rays = None if self._current is None else self._current.rays
+        if rays is None or rays.kept is None:
+            return self.kept_share
+        return kept_share(int(rays.kept.result()[0]), rays.marched)
 
     def state_arrays(self) -> dict:
         """Host copies of the parameters, Adam's state, the occupancy grid's
@@ -247,6 +298,7 @@ class Trainer:
         restore_grid(self.grid, checkpoint["grid"], source)
         self.step_count = int(run["step"])
         self.samples_per_ray = float(run["samples_per_ray"])
+        self.kept_share = float(run["kept_share"])
         self.batch_rays = int(run["batch_rays"])
         self._next = None  # marched from the restored grid at the next step
 
@@ -307,6 +359,11 @@ class StepBatch:
     buffers: StepBuffers
 
 
+def kept_share(kept: int, marched: int) -> float:
+    """The share of ``marched`` samples a cut kept, in (0, 1]."""
+    return min(1.0, max(kept, 1) / max(marched, 1))
+
+
 def adapted_batch_rays(config: TrainConfig, batch_rays: int, samples_per_ray: float,
                        n_evaluated: int) -> tuple[int, float]:
     """(rays of the next step, running mean of samples per ray) after a step
@@ -339,6 +396,15 @@ def resolved_auto(config: TrainConfig, dataset) -> TrainConfig:
 
 
 RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views
+# slots of a training cut over those the last cut's kept share asks for (the
+# share moves from step to step; a cut that overflows drops its last rays' samples)
+CUT_ROOM = 1.25
+# the largest kept share at which cutting pays: the density pass over a marched
+# sample costs ~15% of a network sample's forward and backward (fern, which keeps
+# nearly all, ran 15% fewer steps cutting every step), and the network runs over
+# CUT_ROOM times the kept samples, so a cut pays below (1 - 0.15) / 1.25 = 0.68
+CUT_PAYS = 0.65
+CUT_RECHECK = 64  # steps between the cuts that re-measure a share above CUT_PAYS
 
 
 def view_renderer(rt, field, bounds: SceneBounds, config: TrainConfig, grid,

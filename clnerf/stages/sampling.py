@@ -180,6 +180,41 @@ class Sampler(Stage):
                        samples.t_ends, samples.ray_indices, samples.total)
         return samples
 
+    def cut(self, samples: PackedSamples, sigma, transmittance: float, out: PackedSamples,
+            kept_total) -> PackedSamples:
+        """The samples of each ray in front of the point where its
+        transmittance falls below ``transmittance``, copied and packed into
+        ``out``, at most its capacity C (``kernels/sampling.cl``, "cutting a
+        marched batch"): sample s of a ray is kept iff
+
+            sum_{q < s} sigma_q (t_end_q - t_start_q) < -log(transmittance)
+
+        over the ray's earlier samples q (a prefix of the ray). A ray that
+        would pass slot C keeps those below it, later rays none, and
+        ``out.total[0] = min(K, C)`` with K the number kept.
+
+        samples: the marched samples (their total S); sigma: real [>= S],
+        their densities; out: a PackedSamples with packed_info [R, 2];
+        kept_total: int32 [1], receives K (uncapped). Returns out.
+        """
+        self.check_dtype(sigma=sigma, t_starts=samples.t_starts, cut_t_starts=out.t_starts)
+        n_rays = samples.packed_info.shape[0]
+        if out.packed_info.shape != (n_rays, 2) or not 0 < transmittance < 1:
+            raise ValueError(f"cut: need out.packed_info [{n_rays}, 2] and 0 < transmittance "
+                             f"< 1, got {list(out.packed_info.shape)} and {transmittance}")
+        capacity = out.t_starts.shape[0]
+        # packed_info: int32 [R, 2]; t_starts, t_ends, sigma: real [>= S] -> cut counts
+        self.rt.launch(self.kernel("cut_counts"), n_rays, LOCAL_SIZE, np.int32(n_rays),
+                       self.dtype.type(-np.log(transmittance)), samples.packed_info,
+                       samples.t_starts, samples.t_ends, sigma, out.packed_info)
+        self.pack(out.packed_info, kept_total)
+        # the kept samples: real [C] t_starts, t_ends; int32 [C] ray_indices; int32 [1] total
+        self.rt.launch(self.kernel("cut_samples"), n_rays, LOCAL_SIZE, np.int32(n_rays),
+                       np.int32(capacity), samples.packed_info, samples.t_starts,
+                       samples.t_ends, samples.ray_indices, kept_total, out.packed_info,
+                       out.t_starts, out.t_ends, out.ray_indices, out.total)
+        return out
+
     def pack(self, packed_info, total):
         """Fill the start column of packed_info from its count column.
 
