@@ -179,7 +179,7 @@ PROGRESS_BEFORE = {"kept_share": 1.0}  # no estimate yet: the next cut has room 
 
 CONFIG_DATA_RULES = {"path": optional(text), "downscale": integer(1), "background": COLOUR}
 # the rest of a run record (config.json): allowed in a config file, not used
-RECORD_ONLY = ("scene", "step", "train_seconds", "next_eval_s", "batch_rays", "samples_per_ray")
+RECORD_ONLY = ("scene", *PROGRESS_RULES)  # what a run record holds beyond its settings
 
 
 def config_file_settings(document, source) -> dict:
