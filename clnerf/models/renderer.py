@@ -14,7 +14,10 @@ packed total S back once per batch (one int) and runs the network over S
 rounded up to a multiple of 16. The copy is enqueued, without waiting, as
 the batch is marched (:meth:`Renderer.march`); a trainer marches each
 step's rays during the step before, so the total it waits for was made
-before the work it leaves queued, and the device never runs dry.
+before the work it leaves queued, and the device never runs dry. A
+training batch may be cut behind its rays' opaque fronts first
+(:meth:`Renderer.cut_behind`: a density pass over the marched samples,
+then the network over the samples in front of them).
 """
 
 from __future__ import annotations

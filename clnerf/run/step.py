@@ -1,15 +1,16 @@
 """One training step of a radiance field, entirely on the device.
 
     pick random pixels of all training images -> their target colours
-    -> rays -> render (clip, sample, field, composite)
+    -> rays -> render (clip, sample, [cut behind the opaque fronts,] field, composite)
     [-> each ray's image's colour transform (appearance on)] -> colour loss
     -> backward through [the colour transform,] compositing and the field -> Adam
 
 The host enqueues kernels only; it reads the loss back when it logs. The
-one read of a step, the number of samples its rays were marched to (which
-sizes the network's launches), was enqueued during the step before, ahead
-of that step's network work (:meth:`Trainer.step`): waiting for it never
-empties the queue.
+reads of a step, the number of samples its rays were marched to (which
+sizes the network's launches) and, with ``cut_transmittance``, the number
+the step before's cut kept (which sizes this step's cut), were enqueued
+during the step before, ahead of that step's network work
+(:meth:`Trainer.step`): waiting for them never empties the queue.
 """
 
 from __future__ import annotations
