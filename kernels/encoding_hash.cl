@@ -291,3 +291,29 @@ __kernel void hash_encode_backward(const int n_samples, const int blocks_per_ite
     for (int block = first; block < end; ++block)
         accumulate_block(x, dy, grad_table, n_samples, block, level);
 }
+
+/* ---- reuse: the features of samples an earlier forward encoded.
+ * y[s] = y_from[sources[s]] for the first count[0] samples, 0 for the rest
+ * of the n_samples (a cut batch's network pass takes the features its
+ * density pass computed over the marched samples, instead of encoding the
+ * kept ones again: a copy of L F values instead of 8 L table gathers).
+ * One work-item per sample, a level-major feature loop: 16 neighbouring
+ * work-items write one row of 16 lanes. Global range NB * 16.
+ * sources: int32 [>= count[0]] slots of y_from; count: int32 [1];
+ * y_from: real [>= max source / 16 + 1, L F, 16]; y: real [NB, L F, 16]. */
+__kernel void hash_encode_gather(const int n_samples,
+                                 __global const int* restrict sources,
+                                 __global const int* restrict count,
+                                 __global const real* restrict y_from,
+                                 __global real* restrict y)
+{
+    const int s = get_global_id(0);
+    if (s >= (n_samples + BLOCK - 1) / BLOCK * BLOCK)
+        return;
+    const bool kept = s < min(count[0], n_samples);
+    const int source = kept ? sources[s] : 0;
+#pragma unroll
+    for (int f = 0; f < N_OUTPUTS; ++f)
+        y[BLOCKED_INDEX(s, f, N_OUTPUTS)] = kept ? y_from[BLOCKED_INDEX(source, f, N_OUTPUTS)]
+                                                 : (real)0;
+}

@@ -519,14 +519,15 @@ __kernel void cut_counts(const int n_rays, const real tau_cut,
  * [R, 2], real [>= S], real [>= S], int32 [>= S]); kept_total: int32 [1],
  * K from the scan; cut_info: int32 [R, 2] (start, count) after the scan,
  * counts rewritten where capped; cut_t_starts, cut_t_ends: real [C];
- * cut_ray_indices: int32 [C]; cut_total: int32 [1] = min(K, C). */
+ * cut_ray_indices: int32 [C]; cut_sources: int32 [C], the marched slot of
+ * each kept sample; cut_total: int32 [1] = min(K, C). */
 __kernel void cut_samples(const int n_rays, const int capacity,
                           __global const int* packed_info,
                           __global const real* t_starts, __global const real* t_ends,
                           __global const int* ray_indices, __global const int* kept_total,
                           __global int* cut_info, __global real* cut_t_starts,
                           __global real* cut_t_ends, __global int* cut_ray_indices,
-                          __global int* cut_total)
+                          __global int* cut_sources, __global int* cut_total)
 {
     const int ray = get_global_id(0);
     if (ray >= n_rays)
@@ -539,5 +540,6 @@ __kernel void cut_samples(const int n_rays, const int capacity,
         cut_t_starts[start + k] = t_starts[first + k];
         cut_t_ends[start + k] = t_ends[first + k];
         cut_ray_indices[start + k] = ray_indices[first + k];
+        cut_sources[start + k] = first + k;
     }
 }

@@ -21,7 +21,9 @@ class HostField:
         self.evaluated += n
         return self.rt.to_device(self.sigma(x).astype(self.dtype))
 
-    def forward(self, positions, directions, n):
+    def forward(self, positions, directions, n, kept=None):
+        """``kept`` (the samples are some of the last density call's) is
+        ignored: the functions are evaluated at the positions again."""
         x = from_blocked(positions.get(), n).astype(np.float64)
         self.evaluated += n
         if self.rgb is None:

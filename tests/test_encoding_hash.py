@@ -339,6 +339,61 @@ def test_portable_gather_agrees_with_the_cpu_one(rt, rng):
     np.testing.assert_array_equal(got, want)
 
 
+# -- gather (reusing a forward's features) ----------------------------------------------
+
+
+def gathered(rt, stage, y_from, sources, count, n):
+    """stage.gather on host arrays: y_from [M, L F] rows, sources int [>= n]."""
+    y = stage.gather(rt.to_device(to_blocked(y_from)), rt.to_device(sources.astype(np.int32)),
+                     rt.to_device(np.array([count], np.int32)), n)
+    return from_blocked(y.get(), n), y.get()
+
+
+@pytest.mark.parametrize("name", ["mixed", "three_features", "sixteen_features"])
+@pytest.mark.parametrize("count_shift", [-9, 0, 5])  # count below, at and past n
+def test_gather_copies_the_source_rows(rt, dtype, rng, name, count_shift):
+    """y[s] = y_from[sources[s]] for s < min(count, n), zeros after (the
+    padding of a cut batch); the padding lanes of the last block are 0."""
+    config = CONFIGS[name]
+    stage = encoder(rt, dtype, config)
+    m, n = 300, 45
+    y_from = rng.normal(size=(m, config.n_outputs)).astype(dtype)
+    sources = rng.integers(0, m, size=n + 20)  # entries past count are garbage
+    count = n + count_shift
+    got, blocked = gathered(rt, stage, y_from, sources, count, n)
+    kept = min(count, n)
+    np.testing.assert_array_equal(got[:kept], y_from[sources[:kept]])
+    np.testing.assert_array_equal(got[kept:], 0)
+    assert blocked.shape == (3, config.n_outputs, 16)
+    np.testing.assert_array_equal(blocked[-1, :, n % 16:], 0)
+
+
+def test_gather_of_a_forward_is_the_forward_of_the_gathered_positions(rt, rng):
+    """The features gathered from an encoding of marched positions equal,
+    bit for bit, those of encoding the gathered positions."""
+    stage = encoder(rt, np.float32, MIXED)
+    x = positions(rng, 200, np.float32)
+    table = random_table(MIXED, np.float32, rng)
+    _, y_from = forward(rt, stage, x, table)
+    sources = np.sort(rng.choice(200, size=77, replace=False))
+    got = stage.gather(rt.to_device(y_from), rt.to_device(sources.astype(np.int32)),
+                       rt.to_device(np.array([77], np.int32)), 77).get()
+    np.testing.assert_array_equal(from_blocked(got, 77), forward(rt, stage, x[sources], table)[0])
+
+
+def test_gather_refuses_bad_arguments(rt):
+    stage = encoder(rt, np.float32, MIXED)
+    y_from = rt.zeros((2, MIXED.n_outputs, 16), np.float32)
+    count = rt.zeros(1, np.int32)
+    with pytest.raises(ValueError, match="sources"):
+        stage.gather(y_from, rt.zeros(10, np.int32), count, 20)
+    with pytest.raises(ValueError, match="int32"):
+        stage.gather(y_from, rt.zeros(20, np.int64), count, 20)
+    with pytest.raises(TypeError, match="y_from"):
+        stage.gather(rt.zeros((2, MIXED.n_outputs, 16), np.float64), rt.zeros(20, np.int32),
+                     count, 20)
+
+
 # -- mutations -----------------------------------------------------------------------------
 
 

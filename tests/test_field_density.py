@@ -1,5 +1,7 @@
 """A field's density alone (what occupancy updates and density lattices
-evaluate) is its forward's density, in both precisions, for both models."""
+evaluate) is its forward's density, in both precisions, for both models; a
+forward of some of the density pass's samples (a cut batch) that reuses its
+features is the forward that computes them again."""
 
 import numpy as np
 import pytest
@@ -52,3 +54,56 @@ def test_head_density_alone_ignores_the_padding_lanes(rt, dtype, rng, density):
     want = stage.forward(rt.to_device(to_blocked(rows)), n, raw_colour=colour)[0].get()
     np.testing.assert_array_equal(got, want)
     np.testing.assert_array_equal(sigma.get()[n:], -7)  # nothing past the real samples
+
+
+@pytest.mark.parametrize("model", sorted(FIELDS))
+def test_a_forward_of_kept_samples_is_the_forward_that_encodes_them(rt, dtype, rng, model):
+    """Bit for bit, outputs and parameter gradients: forward(kept=(sources,
+    count)) of samples the last density() call evaluated (77 of 300, in 96
+    slots: the rest padding without gradient) against a forward that
+    encodes those positions itself."""
+    field = FIELDS[model](rt, dtype)
+    marched, n, kept = 300, 96, 77
+    x = rng.uniform(-1, 1, size=(marched, 3)).astype(dtype)
+    d = rng.normal(size=(n, 3))
+    d = rt.to_device(to_blocked((d / np.linalg.norm(d, axis=1, keepdims=True)).astype(dtype)))
+    sources = np.sort(rng.choice(marched, size=kept, replace=False)).astype(np.int32)
+    x_kept = np.zeros((n, 3), dtype)  # the padding slots at the origin, as the sampler leaves them
+    x_kept[:kept] = x[sources]
+    x_kept = rt.to_device(to_blocked(x_kept))
+    dsigma = np.zeros(n, dtype)
+    drgb = np.zeros((n, 3), dtype)
+    dsigma[:kept] = rng.normal(size=kept)
+    drgb[:kept] = rng.normal(size=(kept, 3))
+
+    def run(reuse):
+        if reuse:
+            field.density(rt.to_device(to_blocked(x)), marched)
+            kept_arg = (rt.to_device(np.concatenate([sources, np.full(n - kept, -5, np.int32)])),
+                        rt.to_device(np.array([kept], np.int32)))
+        else:
+            kept_arg = None
+        sigma, rgb = (a.get()[:kept] for a in field.forward(x_kept, d, n, kept=kept_arg))
+        field.backward(rt.to_device(dsigma), rt.to_device(drgb), n)
+        return [sigma, rgb] + [g.get() for _, g in field.parameters()]
+
+    want, got = run(False), run(True)
+    assert np.abs(want[2]).max() > 0  # a gradient flows
+    for w, g in zip(want, got):
+        np.testing.assert_array_equal(g, w)
+
+
+def test_the_ngp_forward_of_kept_samples_takes_the_density_pass_features(rt, rng):
+    """With ``kept`` the hash features come from the density pass, not from
+    the positions given: positions moved by 0.3 change nothing forward."""
+    field = FIELDS["ngp"](rt, np.float64)
+    x = rng.uniform(-0.5, 0.5, size=(64, 3))
+    sources = rng.permutation(64)[:32].astype(np.int32)
+    d = rt.to_device(to_blocked(np.tile([0.0, 0.0, 1.0], (32, 1))))
+    field.density(rt.to_device(to_blocked(x)), 64)
+    kept = (rt.to_device(sources), rt.to_device(np.array([32], np.int32)))
+    moved = rt.to_device(to_blocked(x[sources] + 0.3))
+    got = field.forward(moved, d, 32, kept=kept)[0].get()
+    want = field.forward(rt.to_device(to_blocked(x[sources])), d, 32)[0].get()
+    assert not np.array_equal(field.forward(moved, d, 32)[0].get(), want)
+    np.testing.assert_array_equal(got, want)

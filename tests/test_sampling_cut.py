@@ -51,7 +51,7 @@ def run_cut(rt, stage, info, t_starts, t_ends, ray_indices, sigma, transmittance
     dev = rt.to_device
     samples = PackedSamples(dev(info), dev(t_starts), dev(t_ends), dev(ray_indices),
                             dev(np.array([t_starts.size], np.int32)))
-    out = PackedSamples.empty(rt, info.shape[0], capacity, stage.dtype)
+    out = PackedSamples.empty(rt, info.shape[0], capacity, stage.dtype, sources=True)
     kept_total = rt.empty(1, np.int32)
     stage.cut(samples, dev(sigma), transmittance, out, kept_total)
     return out, int(kept_total.get()[0])
@@ -87,6 +87,7 @@ def test_cut_matches_reference(rt, dtype, rng, n_rays, extremes, transmittance):
     np.testing.assert_array_equal(out.t_starts.get()[:want_total], t0[kept])
     np.testing.assert_array_equal(out.t_ends.get()[:want_total], t1[kept])
     np.testing.assert_array_equal(out.ray_indices.get()[:want_total], rays[kept])
+    np.testing.assert_array_equal(out.sources.get()[:want_total], kept)
 
 
 def test_capacity_caps_the_kept_samples_like_the_march(rt, dtype, rng):
@@ -105,6 +106,7 @@ def test_capacity_caps_the_kept_samples_like_the_march(rt, dtype, rng):
     assert (got_info[:, 0] + got_info[:, 1] <= capacity)[got_info[:, 1] > 0].all()
     np.testing.assert_array_equal(out.t_starts.get(), t0[kept])
     np.testing.assert_array_equal(out.ray_indices.get(), rays[kept])
+    np.testing.assert_array_equal(out.sources.get(), kept)
 
 
 def test_transparent_rays_keep_every_sample_and_opaque_ones_one(rt, dtype, rng):
@@ -124,21 +126,25 @@ def test_bad_arguments_are_refused(rt):
     stage = Sampler(rt, np.float32)
     samples = PackedSamples.empty(rt, 4, 16, np.float32)
     sigma = rt.zeros(16, np.float32)
+
+    def out(n_rays=4, sources=True, dtype=np.float32):
+        return PackedSamples.empty(rt, n_rays, 16, dtype, sources=sources)
+
     with pytest.raises(ValueError, match="packed_info"):
-        stage.cut(samples, sigma, 1e-4, PackedSamples.empty(rt, 5, 16, np.float32),
-                  rt.empty(1, np.int32))
+        stage.cut(samples, sigma, 1e-4, out(n_rays=5), rt.empty(1, np.int32))
+    with pytest.raises(ValueError, match="no sources"):
+        stage.cut(samples, sigma, 1e-4, out(sources=False), rt.empty(1, np.int32))
     with pytest.raises(ValueError, match="transmittance"):
-        stage.cut(samples, sigma, 1.0, PackedSamples.empty(rt, 4, 16, np.float32),
-                  rt.empty(1, np.int32))
+        stage.cut(samples, sigma, 1.0, out(), rt.empty(1, np.int32))
     with pytest.raises(TypeError, match="sigma"):
-        stage.cut(samples, rt.zeros(16, np.float64), 1e-4,
-                  PackedSamples.empty(rt, 4, 16, np.float32), rt.empty(1, np.int32))
+        stage.cut(samples, rt.zeros(16, np.float64), 1e-4, out(), rt.empty(1, np.int32))
 
 
 @pytest.mark.parametrize("old, new", [
     ("tau < tau_cut", "tau <= tau_cut"),
     ("min(kept_total[0], capacity)", "kept_total[0]"),
     ("cut_t_ends[start + k] = t_ends[first + k]", "cut_t_ends[start + k] = t_starts[first + k]"),
+    ("cut_sources[start + k] = first + k", "cut_sources[start + k] = start + k"),
 ])
 def test_mutations_are_caught(rt, rng, old, new):
     """The reference comparison notices a broken cut (the <= mutation with
@@ -154,7 +160,8 @@ def test_mutations_are_caught(rt, rng, old, new):
     out, _ = run_cut(rt, stage, info, t0, t1, rays, sigma, transmittance, capacity)
     want_info, kept, _ = reference_cut(info, t0, t1, sigma, transmittance, capacity, np.float64)
     same = (np.array_equal(out.packed_info.get(), want_info) and out.total.get()[0] == kept.size
-            and np.array_equal(out.t_ends.get()[:kept.size], t1[kept]))
+            and np.array_equal(out.t_ends.get()[:kept.size], t1[kept])
+            and np.array_equal(out.sources.get()[:kept.size], kept))
     assert not same
 
 

@@ -87,6 +87,8 @@ class NGPField:
                                                    n_extra=SH_FEATURES), seed + 2)
         self.head = FieldHead(rt, dtype, config.density, config.density_bias)
         self._capacity = -1
+        # hash features of the last density() call: real [NB', L F, 16], grown on demand
+        self._density_encoded = self.rt.empty((0, n_hash, BLOCK), self.dtype)
 
     def _grow(self, n: int):
         """Encoding, head and gradient buffers for at least n samples."""
@@ -103,19 +105,29 @@ class NGPField:
         self._sigma, self._rgb = empty(n, self.dtype), empty((n, 3), self.dtype)
         self._capacity = n
 
-    def forward(self, positions, directions, n: int):
+    def forward(self, positions, directions, n: int, kept=None):
         """Density and colour of n samples.
 
         Args:
             positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
             directions: real [NB, 3, 16] blocked unit directions.
+            kept: None, or (sources int32 [>= n], count int32 [1]) when the
+                samples are ones the last :meth:`density` call evaluated
+                (a cut batch): sample s < count[0] is its sample sources[s],
+                the rest are padding. Their hash features are then copied
+                from that call (:meth:`HashEncoding.gather`) instead of
+                encoded again; the padding gets zero features.
         Returns:
             (sigma real [n], rgb real [n, 3]), owned by the field.
         """
         self._grow(n)
         nb = n_blocks(n)
         self._positions = positions
-        encoded = self.encoding.forward(positions, self.table, n, out=self._encoded[:nb])
+        if kept is None:
+            encoded = self.encoding.forward(positions, self.table, n, out=self._encoded[:nb])
+        else:
+            encoded = self.encoding.gather(self._density_encoded, *kept, n,
+                                           out=self._encoded[:nb])
         self._geo = self.density_net.forward(encoded, n)
         sh = self.directions.forward(directions, n, out=self._sh[:nb])
         self._raw_colour = self.colour_net.forward(self._geo, n, extra=sh)
@@ -131,11 +143,16 @@ class NGPField:
             positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
         Returns:
             sigma real [n], owned by the field (overwrites what the last
-            forward saved for its backward).
+            forward saved for its backward; the hash features stay for a
+            forward of some of these samples, see ``kept``).
         """
         self._grow(n)
+        nb = n_blocks(n)
+        if self._density_encoded.shape[0] < nb:
+            self._density_encoded = self.rt.empty((nb, *self._density_encoded.shape[1:]),
+                                                  self.dtype)
         encoded = self.encoding.forward(positions, self.table, n,
-                                        out=self._encoded[:n_blocks(n)])
+                                        out=self._density_encoded[:nb])
         return self.head.forward_density(self.density_net.forward(encoded, n), n,
                                          self._sigma[:n])
 

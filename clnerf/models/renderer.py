@@ -245,7 +245,9 @@ class Renderer:
         s = batch.buffers
         samples = (s.samples if batch.samples is None else batch.samples).first(n)
         positions, sample_directions = self._positions(samples, batch)
-        sigma, rgb = self.field.forward(positions, sample_directions, n)
+        # a cut batch's samples are some of those its density pass evaluated
+        kept = None if batch.samples is None else (samples.sources, samples.total)
+        sigma, rgb = self.field.forward(positions, sample_directions, n, kept=kept)
         self.n_evaluated = n
         self.samples_rendered += n
         self._rendered = s
@@ -317,7 +319,8 @@ class BatchBuffers:
         """The packed samples a cut of this batch keeps, ``slots`` of them
         (<= the capacity), in buffers kept for the next cuts."""
         if self._cut is None:
-            self._cut = PackedSamples.empty(self.rt, self.n_rays, self.capacity, self.dtype)
+            self._cut = PackedSamples.empty(self.rt, self.n_rays, self.capacity, self.dtype,
+                                            sources=True)
         return self._cut.first(slots)
 
 

@@ -78,12 +78,14 @@ class TinyField:
         self._rgb = self.rt.empty((n, 3), self.dtype)
         self._capacity = n
 
-    def forward(self, positions, directions, n: int):
+    def forward(self, positions, directions, n: int, kept=None):
         """Density and colour of n samples.
 
         Args:
             positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
             directions: real [NB, 3, 16] blocked (unused by this model).
+            kept: as for NGPField.forward; unused: the frequency encoding
+                is recomputed from the positions (a few sines a sample).
         Returns:
             (sigma real [n], rgb real [n, 3]), owned by the field.
         """

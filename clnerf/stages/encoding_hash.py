@@ -61,6 +61,7 @@ from .stage import Stage
 FORWARD_LOCAL = (16, 1)  # (sample blocks, levels) per work-group; fixed: no recompiles
 ATOMIC_LOCAL = (16, 1)   # work-items per group of the atomic backward
 SERIAL_LOCAL = (1, 1)    # one work-item per level: the serial backward
+GATHER_LOCAL = 64        # samples per work-group of the gather; fixed: no recompiles
 ACCUMULATE_MODES = ("auto", "serial", "atomic")
 INIT_SCALE = 1e-4        # table entries start U(-1e-4, 1e-4) (the paper's choice)
 MAX_LOG2_TABLE_SIZE = 24
@@ -196,6 +197,7 @@ class HashEncoding(Stage):
         self.defines["GRAD_ATOMIC"] = int(self.accumulate == "atomic")
         self._forward_kernel = self.kernel("hash_encode_forward")
         self._backward_kernel = self.kernel("hash_encode_backward")
+        self._gather_kernel = self.kernel("hash_encode_gather")
 
     def init_table(self, seed: int):
         """A fresh table on the device: real [rows, F], U(-1e-4, 1e-4)."""
@@ -220,6 +222,29 @@ class HashEncoding(Stage):
         y = output(self.rt, out, (blocks, self.config.n_outputs, BLOCK), self.dtype, "y")
         self.rt.launch(self._forward_kernel, (blocks, self.config.n_levels), FORWARD_LOCAL,
                        np.int32(n_samples), x, table, y)
+        return y
+
+    def gather(self, y_from, sources, count, n_samples: int, out=None):
+        """Features that :meth:`forward` computed already, rearranged:
+        ``y[s] = y_from[sources[s]]`` for ``s < count[0]``, 0 for the other
+        slots up to n_samples (the network pass of a cut batch takes its
+        density pass's features: ~2 ms where encoding 65k samples again
+        takes ~16 ms at 800x800 on two cores).
+
+        y_from: real [NB', L F, 16]; sources: int32 [>= n_samples], slots of
+        y_from (read below count[0] only); count: int32 [1] (on the device).
+        Returns y: real [NB, L F, 16].
+        """
+        blocks = n_blocks(n_samples)
+        self.check_dtype(y_from=y_from)
+        if sources.dtype != np.int32 or count.dtype != np.int32 or sources.shape[0] < n_samples:
+            raise ValueError(f"hash encoding gather: need int32 sources [>= {n_samples}] and "
+                             f"count [1], got {sources.dtype} {list(sources.shape)} and "
+                             f"{count.dtype}")
+        # y: real [NB, L F, 16]
+        y = output(self.rt, out, (blocks, self.config.n_outputs, BLOCK), self.dtype, "y")
+        self.rt.launch(self._gather_kernel, blocks * BLOCK, GATHER_LOCAL, np.int32(n_samples),
+                       sources, count, y_from, y)
         return y
 
     def backward(self, x, dy, n_samples: int, out=None):

@@ -46,17 +46,21 @@ class PackedSamples:
     t_ends: cla.Array       # real [C]
     ray_indices: cla.Array  # int32 [C]
     total: cla.Array        # int32 [1]: S = sum of the counts
+    sources: cla.Array | None = None  # int32 [C]: a cut's, the marched slot of each sample
 
     @classmethod
-    def empty(cls, rt, n_rays: int, capacity: int, dtype) -> "PackedSamples":
+    def empty(cls, rt, n_rays: int, capacity: int, dtype,
+              sources: bool = False) -> "PackedSamples":
+        """Unwritten buffers; with ``sources`` for the output of :meth:`Sampler.cut`."""
         return cls(rt.empty((n_rays, 2), np.int32), rt.empty(capacity, dtype),
                    rt.empty(capacity, dtype), rt.empty(capacity, np.int32),
-                   rt.empty(1, np.int32))
+                   rt.empty(1, np.int32), rt.empty(capacity, np.int32) if sources else None)
 
     def first(self, n: int) -> "PackedSamples":
         """The same samples with capacity n (the first n slots; n >= total)."""
         return PackedSamples(self.packed_info, self.t_starts[:n], self.t_ends[:n],
-                             self.ray_indices[:n], self.total)
+                             self.ray_indices[:n], self.total,
+                             None if self.sources is None else self.sources[:n])
 
 
 class Sampler(Stage):
@@ -194,25 +198,29 @@ class Sampler(Stage):
         ``out.total[0] = min(K, C)`` with K the number kept.
 
         samples: the marched samples (their total S); sigma: real [>= S],
-        their densities; out: a PackedSamples with packed_info [R, 2];
-        kept_total: int32 [1], receives K (uncapped). Returns out.
+        their densities; out: a PackedSamples with packed_info [R, 2] and
+        sources (``out.sources[k]`` receives the marched slot of kept
+        sample k); kept_total: int32 [1], receives K (uncapped). Returns out.
         """
         self.check_dtype(sigma=sigma, t_starts=samples.t_starts, cut_t_starts=out.t_starts)
         n_rays = samples.packed_info.shape[0]
-        if out.packed_info.shape != (n_rays, 2) or not 0 < transmittance < 1:
-            raise ValueError(f"cut: need out.packed_info [{n_rays}, 2] and 0 < transmittance "
-                             f"< 1, got {list(out.packed_info.shape)} and {transmittance}")
+        if (out.packed_info.shape != (n_rays, 2) or out.sources is None
+                or not 0 < transmittance < 1):
+            raise ValueError(f"cut: need out.packed_info [{n_rays}, 2], out.sources and "
+                             f"0 < transmittance < 1, got {list(out.packed_info.shape)}, "
+                             f"{'no ' if out.sources is None else ''}sources and {transmittance}")
         capacity = out.t_starts.shape[0]
         # packed_info: int32 [R, 2]; t_starts, t_ends, sigma: real [>= S] -> cut counts
         self.rt.launch(self.kernel("cut_counts"), n_rays, LOCAL_SIZE, np.int32(n_rays),
                        self.dtype.type(-np.log(transmittance)), samples.packed_info,
                        samples.t_starts, samples.t_ends, sigma, out.packed_info)
         self.pack(out.packed_info, kept_total)
-        # the kept samples: real [C] t_starts, t_ends; int32 [C] ray_indices; int32 [1] total
+        # the kept samples: real [C] t_starts, t_ends; int32 [C] ray_indices, sources;
+        # int32 [1] total
         self.rt.launch(self.kernel("cut_samples"), n_rays, LOCAL_SIZE, np.int32(n_rays),
                        np.int32(capacity), samples.packed_info, samples.t_starts,
                        samples.t_ends, samples.ray_indices, kept_total, out.packed_info,
-                       out.t_starts, out.t_ends, out.ray_indices, out.total)
+                       out.t_starts, out.t_ends, out.ray_indices, out.sources, out.total)
         return out
 
     def pack(self, packed_info, total):
