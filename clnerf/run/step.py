@@ -398,12 +398,15 @@ def resolved_auto(config: TrainConfig, dataset) -> TrainConfig:
 
 RENDER_TRANSMITTANCE_STOP = 1e-4  # early ray termination when rendering views
 # slots of a training cut over those the last cut's kept share asks for (the
-# share moves from step to step; a cut that overflows drops its last rays' samples)
-CUT_ROOM = 1.25
+# share moves from step to step; a cut that overflows drops its last rays'
+# samples). Lego 800x800, 1058 cuts in 1500 steps: the kept samples over the
+# share times the marched ones had median 1.00, 99th percentile 1.06, most 1.106
+CUT_ROOM = 1.12
 # the largest kept share at which cutting pays: the density pass over a marched
 # sample costs ~15% of a network sample's forward and backward (fern, which keeps
 # nearly all, ran 15% fewer steps cutting every step), and the network runs over
-# CUT_ROOM times the kept samples, so a cut pays below (1 - 0.15) / 1.25 = 0.68
+# CUT_ROOM times the kept samples, so a cut pays below (1 - 0.15) / 1.12 = 0.76;
+# 0.65 (measured with 25% room) leaves a margin for that estimate
 CUT_PAYS = 0.65
 CUT_RECHECK = 64  # steps between the cuts that re-measure a share above CUT_PAYS
 
