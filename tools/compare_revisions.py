@@ -19,7 +19,11 @@ settings). Each step is waited for, as ``clnerf train`` does when it logs;
 the first, which builds the kernels, does not count as training time;
 evaluations (every ``--eval-every-s`` seconds of training, and at 30, 60
 and 120 s) do not count as training time. Prints one JSON line per run and
-the medians: samples/s, PSNR at 30/60/120 s, time to 30 dB. Older revisions
+the medians: network samples/s (those the field ran over), samples covered/s
+(a step that cuts its batch behind the opaque fronts covers its marched
+samples: the network ran over the kept ones, the density pass ruled out the
+rest; other steps cover their network samples), rays/s, PSNR at 30/60/120 s,
+time to 30 dB. Older revisions
 may pick another default device: the run sets PYOPENCL_CTX to PoCL's
 platform for them.
 """
@@ -72,14 +76,20 @@ h, w = a["test_images"].shape[1:3]
 def evaluate():
     return float(np.mean([psnr(backend.render(p, k, h, w), image) for p, k, image
                           in zip(a["test_poses"], a["test_intrinsics"], a["test_images"])]))
-train_s, samples, curve, next_eval, first_30 = 0.0, 0, [], every_s, None
+train_s, samples, covered, rays, curve, next_eval, first_30 = 0.0, 0, 0, 0, [], every_s, None
+trainer = backend.trainer
 while train_s < seconds:
+    step_rays = getattr(trainer, "batch_rays", config.batch_rays)  # this step's, nearly
+    marched = getattr(trainer, "samples_marched", 0)  # revisions that cut: marched of cuts
     start = time.perf_counter()
     backend.step(min(train_s / budget, 1.0)) if budget else backend.step()
     if backend.steps == 1:  # builds the kernels (PoCL caches them for later rounds)
         continue
     train_s += time.perf_counter() - start
-    samples += backend.trainer.renderer.n_evaluated
+    samples += trainer.renderer.n_evaluated
+    cut = getattr(trainer, "samples_marched", 0) - marched
+    covered += cut or trainer.renderer.n_evaluated
+    rays += step_rays
     if (every_s and train_s >= next_eval) or (marks and train_s >= marks[0]):
         while marks and train_s >= marks[0]:
             marks.pop(0)
@@ -90,7 +100,8 @@ while train_s < seconds:
             first_30 = train_s
 print(json.dumps({"tree": str(clnerf.__file__), "config": dataclasses.asdict(config),
                   "steps": backend.steps, "train_s": train_s,
-                  "samples_per_s": samples / train_s, "time_to_30": first_30, "curve": curve}))
+                  "samples_per_s": samples / train_s, "covered_per_s": covered / train_s,
+                  "rays_per_s": rays / train_s, "time_to_30": first_30, "curve": curve}))
 '''
 
 
@@ -164,12 +175,13 @@ def main():
                            capture_output=True)
     for name, label in (("old", args.revision), ("new", "this tree")):
         median = {key: statistics.median([r[key] for r in runs[name]])
-                  for key in ("samples_per_s", "steps")}
+                  for key in ("samples_per_s", "covered_per_s", "rays_per_s", "steps")}
         psnrs = [statistics.median([at(r, m) or float("nan") for r in runs[name]]) for m in MARKS]
         reached = [r["time_to_30"] for r in runs[name] if r["time_to_30"] is not None]
         thirty = (f"time to 30 dB {statistics.median(reached):.0f} s in {len(reached)} of "
                   f"{len(runs[name])} runs" if reached else "30 dB not reached")
-        print(f"{label}: samples/s {median['samples_per_s']:,.0f}, PSNR at "
+        print(f"{label}: network samples/s {median['samples_per_s']:,.0f}, samples covered/s "
+              f"{median['covered_per_s']:,.0f}, rays/s {median['rays_per_s']:,.0f}, PSNR at "
               + ", ".join(f"{m:g} s {p:.2f}" for m, p in zip(MARKS, psnrs)) + f", {thirty}")
 
 
