@@ -23,7 +23,8 @@ from clnerf.bench import quadrature
 from clnerf.bench.cases import RELU_MARGIN, away_from_kink, composite_dense
 from clnerf.bench.curves import held_out_psnr
 from clnerf.bench.profiling import ProfiledRuntime, time_device
-from clnerf.bench.report import write_json
+from clnerf.bench.cli import add_arguments, config_from
+from clnerf.bench.report import step_markdown, write_json
 from clnerf.bench.torch_models import (
     TorchBackend,
     TorchNGP,
@@ -375,6 +376,30 @@ def test_training_step_broken_down_by_stage(quick):
     hashed = {s["stage"]: s for s in entries["ngp"]["stages"]}["encoding_hash"]
     assert hashed["metric"] == "gbps" and finite_positive(hashed["rate"])
     assert "encoding_frequency" in {s["stage"] for s in entries["tiny"]["stages"]}
+
+
+def test_step_line_names_the_cut_steps():
+    """marched_per_step is a mean over all recorded steps: the line gives the
+    cut steps and what each of them marched."""
+    entry = {"model": "ngp", "dataset": "lego", "height": 100, "width": 100,
+             "dtype": "float32", "steps": 50, "warmup_steps": 300, "rays_per_step": 2240,
+             "samples_per_step": 60000.0, "marched_per_step": 2400.0, "cut_steps": 2,
+             "samples_per_s": 1.2e6, "wall_ms": 50.0, "kernel_ms": 48.0, "idle_ms": 2.0,
+             "stages": []}
+    line = step_markdown(entry)[2]
+    assert ("60000 network samples (2 of the 50 steps cut behind their opaque fronts, "
+            "from 60000 marched samples each), 50.0 ms wall") in line
+    assert "cut" not in step_markdown({**entry, "cut_steps": 0, "marched_per_step": 0.0})[2]
+
+
+@pytest.mark.parametrize("flags, warmup", [([], 300), (["--quick"], 30),
+                                           (["--step-warmup", "1200"], 1200)])
+def test_step_warmup_option(flags, warmup):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    assert config_from(parser.parse_args(flags)).step.warmup == warmup
 
 
 NO_TORCH = "import sys; sys.modules['torch'] = None; from clnerf.cli import main; sys.exit(main())"

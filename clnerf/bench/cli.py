@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser):
     parser.add_argument("--train-seconds", type=positive_float, metavar="S",
                         help="training wall time per model and backend")
     parser.add_argument("--repeats", type=positive_int, help="timed calls per measurement")
+    parser.add_argument("--step-warmup", type=positive_int, metavar="N",
+                        help="training steps before the step section records (default: 300, "
+                             "30 in --quick)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
@@ -62,6 +65,9 @@ def config_from(args):
         config = dataclasses.replace(config, downscale=args.downscale)
     if args.repeats is not None:
         config = dataclasses.replace(config, repeats=args.repeats)
+    if args.step_warmup is not None:
+        config = dataclasses.replace(config, step=dataclasses.replace(
+            config.step, warmup=args.step_warmup))
     if args.train_seconds is not None:
         config = dataclasses.replace(config, training=dataclasses.replace(
             config.training, seconds=args.train_seconds))

@@ -125,14 +125,25 @@ def markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+def _cuts(entry: dict) -> str:
+    """How many of the recorded steps were cut behind their opaque fronts,
+    and the samples their density passes marched (bench JSON of revisions
+    before cut_steps: none)."""
+    cuts = entry.get("cut_steps")
+    if not cuts:
+        return ""
+    marched = entry["marched_per_step"] * entry["steps"] / cuts
+    return (f" ({cuts} of the {entry['steps']} steps cut behind their opaque fronts, "
+            f"from {marched:.0f} marched samples each)")
+
+
 def step_markdown(entry: dict) -> list[str]:
     """One model's training step by stage (clnerf.bench.step)."""
     head = [f"### One training step of {entry['model']} ({entry['dataset']} "
             f"{entry['height']}x{entry['width']}, {entry['dtype']})", "",
             f"Mean of {entry['steps']} steps after {entry['warmup_steps']}: "
             f"{entry['rays_per_step']} rays, {entry['samples_per_step']:.0f} network samples"
-            + (f" (cut from {entry['marched_per_step']:.0f} marched)"
-               if entry.get("marched_per_step") else "") + ", "
+            + _cuts(entry) + ", "
             f"{entry['wall_ms']:.1f} ms wall ({entry['samples_per_s'] / 1e3:.0f}k samples/s): "
             f"kernels {entry['kernel_ms']:.1f} ms, device waiting for the host "
             f"{entry['idle_ms']:.1f} ms ({100 * entry['idle_ms'] / entry['wall_ms']:.1f}%).", ""]

@@ -1,9 +1,11 @@
 """Where a training step's time goes: one step of each model, by stage.
 
-Each model (``clnerf.models.MODELS``) trains with its own settings
-(``TrainConfig.for_model``, as ``clnerf train`` would; a quick run makes the
+Each model (``clnerf.models.MODELS``) trains with the settings ``clnerf
+train`` picks for the data (its own, with the data's and the device's
+defaults: :func:`clnerf.run.loop.chosen_config`; a quick run makes the
 networks smaller) for ``warmup`` steps, so that its occupancy grid (if it has
-one) has settled and its rays per step have adapted;
+one) has settled, its rays per step have adapted and its batches are cut
+behind their opaque fronts if the scene pays for it;
 then ``steps`` more steps run back to back (no host wait between them) with
 every kernel's OpenCL profiling event recorded. A stage is one kernel file
 (``kernels/<stage>.cl``): its device time is the sum of its events' ``end -
@@ -34,7 +36,7 @@ from collections import defaultdict
 import numpy as np
 
 from ..models import MODELS
-from ..run.loop import scene_bounds
+from ..run.loop import chosen_config, scene_bounds
 from ..run.step import TrainConfig, Trainer
 from ..stages.encoding_hash import HashEncoding
 from ..stages.mlp import MLP
@@ -88,14 +90,18 @@ def stage_of(kernel: str, kernel_files: dict) -> str:
 
 def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     """One model's step by stage on ``rt`` (a ProfiledRuntime); see the module."""
-    config = TrainConfig.for_model(model, model_config=plan.model_overrides.get(model, {}))
+    given = plan.model_overrides.get(model)
+    overrides = {"model_config": given} if given else {}
+    config = chosen_config(TrainConfig.for_model(model, **overrides), overrides, dataset,
+                           rt.device)
     trainer = Trainer(rt, dataset.train, scene_bounds(dataset, config), dataset.background,
                       config)
     warmup = plan.warmup if trainer.grid is not None else min(plan.warmup, COMPILE_STEPS)
     for _ in range(warmup):
         trainer.step()
     rt.finish()
-    samples_before, marched_before = trainer.samples_seen, trainer.samples_marched
+    samples_before, marched_before, cuts_before = (trainer.samples_seen,
+                                                   trainer.samples_marched, trainer.cuts)
     start = time.perf_counter()
     with rt.recording() as events:
         for _ in range(plan.steps):
@@ -104,6 +110,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     wall = time.perf_counter() - start
     samples = (trainer.samples_seen - samples_before) / plan.steps
     marched = (trainer.samples_marched - marched_before) / plan.steps  # by cut density passes
+    cut_steps = trainer.cuts - cuts_before
     seconds: dict[str, float] = defaultdict(float)
     launches: dict[str, int] = defaultdict(int)
     kernels: dict[str, set] = defaultdict(set)
@@ -128,7 +135,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     return {"model": model, "dataset": dataset.name, "height": dataset.height,
             "width": dataset.width, "dtype": config.dtype, "warmup_steps": warmup,
             "steps": plan.steps, "rays_per_step": trainer.batch_rays,
-            "samples_per_step": samples, "marched_per_step": marched,
+            "samples_per_step": samples, "marched_per_step": marched, "cut_steps": cut_steps,
             "samples_per_s": samples / wall_s,
             "wall_ms": 1e3 * wall_s, "kernel_ms": 1e3 * kernel_s,
             "idle_ms": 1e3 * (wall_s - kernel_s), "stages": stages}
