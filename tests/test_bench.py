@@ -362,6 +362,8 @@ def test_training_step_broken_down_by_stage(quick):
         stages = {s["stage"]: s for s in e["stages"]}
         assert {"mlp", "composite", "adam", "loss", "rays"} <= set(stages), model
         assert math.isclose(sum(s["ms"] for s in e["stages"]), e["kernel_ms"], rel_tol=1e-9)
+        assert all(math.isclose(sum(s["kernels"].values()), s["ms"], rel_tol=1e-9)
+                   for s in e["stages"]), model
         assert math.isclose(e["kernel_ms"] + e["idle_ms"], e["wall_ms"], rel_tol=1e-9)
         assert 0 < e["kernel_ms"] <= e["wall_ms"] * 1.001, model  # profiling clock rounding
         assert all(0 < s["share"] <= 1 and s["launches"] > 0 for s in e["stages"]), model
@@ -372,6 +374,8 @@ def test_training_step_broken_down_by_stage(quick):
         assert 0 < stages["mlp"]["fraction_of_ceiling"] < 1.5, model
         assert finite_positive(e["samples_per_s"]) and e["samples_per_step"] > 0
         assert f"### One training step of {model}" in text
+        largest = max((ms, name) for s in e["stages"] for name, ms in s["kernels"].items())
+        assert f"Largest kernels (ms per step): {largest[1]} {largest[0]:.3g}" in text
     assert entries["ngp"]["stages"][0]["stage"] in {"mlp", "encoding_hash"}
     hashed = {s["stage"]: s for s in entries["ngp"]["stages"]}["encoding_hash"]
     assert hashed["metric"] == "gbps" and finite_positive(hashed["rate"])
@@ -385,7 +389,8 @@ def test_step_line_names_the_cut_steps():
              "dtype": "float32", "steps": 50, "warmup_steps": 300, "rays_per_step": 2240,
              "samples_per_step": 60000.0, "marched_per_step": 2400.0, "cut_steps": 2,
              "samples_per_s": 1.2e6, "wall_ms": 50.0, "kernel_ms": 48.0, "idle_ms": 2.0,
-             "stages": []}
+             "stages": [{"stage": "mlp", "ms": 48.0, "share": 0.96, "launches": 14.0,
+                         "kernels": {"mlp_forward": 20.0, "mlp_backward": 28.0}}]}
     line = step_markdown(entry)[2]
     assert ("60000 network samples (2 of the 50 steps cut behind their opaque fronts, "
             "from 60000 marched samples each), 50.0 ms wall") in line

@@ -137,6 +137,9 @@ def _cuts(entry: dict) -> str:
             f"from {marched:.0f} marched samples each)")
 
 
+LARGEST_KERNELS = 6  # named below a step's table
+
+
 def step_markdown(entry: dict) -> list[str]:
     """One model's training step by stage (clnerf.bench.step)."""
     head = [f"### One training step of {entry['model']} ({entry['dataset']} "
@@ -153,8 +156,12 @@ def step_markdown(entry: dict) -> list[str]:
             for s in entry["stages"]]
     rows.append(["(device waiting for the host)", entry["idle_ms"],
                  100 * entry["idle_ms"] / entry["wall_ms"], None, "", None])
+    largest = sorted(((ms, name) for s in entry["stages"] for name, ms in s["kernels"].items()),
+                     reverse=True)[:LARGEST_KERNELS]
     return head + _table(["stage", "ms per step", "% of step", "launches", "rate",
-                          "% of ceiling"], rows)
+                          "% of ceiling"], rows) + [
+        "", "Largest kernels (ms per step): "
+        + ", ".join(f"{name} {ms:.3g}" for ms, name in largest) + "."]
 
 
 NO_TORCH = "torch not installed"  # in the torch-only cells of a report made without torch

@@ -9,7 +9,8 @@ behind their opaque fronts if the scene pays for it;
 then ``steps`` more steps run back to back (no host wait between them) with
 every kernel's OpenCL profiling event recorded. A stage is one kernel file
 (``kernels/<stage>.cl``): its device time is the sum of its events' ``end -
-start``. Per step:
+start``, and so is each of its kernels' (``kernels``: name -> ms per step).
+Per step:
 
 - ``wall_ms``: host wall time of a step (steps are enqueued back to back and
   the queue is waited for once at the end);
@@ -113,19 +114,22 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     cut_steps = trainer.cuts - cuts_before
     seconds: dict[str, float] = defaultdict(float)
     launches: dict[str, int] = defaultdict(int)
-    kernels: dict[str, set] = defaultdict(set)
+    kernels: dict[str, dict] = defaultdict(lambda: defaultdict(float))  # stage -> kernel -> s
     for event, kernel in zip(events, events.kernels):
         stage = stage_of(kernel, rt.kernel_files)
-        seconds[stage] += (event.profile.end - event.profile.start) * 1e-9 / plan.steps
+        kernel_seconds = (event.profile.end - event.profile.start) * 1e-9 / plan.steps
+        seconds[stage] += kernel_seconds
         launches[stage] += 1
-        kernels[stage].add(kernel)
+        kernels[stage][kernel] += kernel_seconds
     kernel_s, wall_s = sum(seconds.values()), wall / plan.steps
     work = work_per_sample(trainer.field, np.dtype(config.dtype).itemsize)
     ceiling = {"gflops": ceilings.peak_gflops.get(config.dtype), "gbps": ceilings.copy_gbps}
     stages = []
     for stage in sorted(seconds, key=seconds.get, reverse=True):
         entry = {"stage": stage, "ms": 1e3 * seconds[stage], "share": seconds[stage] / wall_s,
-                 "launches": launches[stage] / plan.steps, "kernels": sorted(kernels[stage])}
+                 "launches": launches[stage] / plan.steps,
+                 "kernels": {name: 1e3 * t for name, t in sorted(kernels[stage].items(),
+                                                                 key=lambda kv: -kv[1])}}
         if stage in work:
             metric, per_sample, per_marched = work[stage]
             rate = (per_sample * samples + per_marched * marched) / seconds[stage] * 1e-9
