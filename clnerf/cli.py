@@ -197,12 +197,13 @@ def cmd_train(args) -> int:
             '(random_background "on": the images have alpha; "off" in a --config file to change)')
     if config.grid_resolution:
         model = run.trainer.model_config
+        batch = (f"{config.target_samples} samples" if config.target_samples
+                 else f"{config.batch_rays} rays")
         log(f"clnerf: resolution: finest hash level {getattr(model, 'max_resolution', '-')}, "
             f"2^{getattr(model, 'log2_table_size', '-')} table rows, "
             f"{config.grid_resolution}^3 occupancy grid, march step = box diagonal / "
-            f"{config.march_steps_per_diagonal} (from the pixel footprint and the device's "
-            "cache unless set; "
-            "--print-config shows every setting)")
+            f"{config.march_steps_per_diagonal}, {batch} a step (from the pixel footprint, "
+            "the table and the device's cache unless set; --print-config shows every setting)")
     (out / "config.json").write_text(json.dumps(run.run_record(), indent=2) + "\n")
     TrainingCameras.of_split(dataset.train).write(out / CAMERAS_FILE)
     minutes, steps = args.minutes, args.steps

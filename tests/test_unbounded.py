@@ -23,7 +23,7 @@ from clnerf.models.renderer import SceneBounds, render_image
 from clnerf.outputs.mesh import export_mesh
 from clnerf.outputs.points import export_points
 from clnerf.outputs.surface_error import builtin_surface_error
-from clnerf.run.defaults import box_cells, data_defaults
+from clnerf.run.defaults import box_cells, data_defaults, samples_per_step
 from clnerf.run.loop import UNBOUNDED_FAR, Run, RunOptions, scene_bounds
 from clnerf.run.saved import load_saved_model
 from clnerf.run.step import TrainConfig
@@ -134,31 +134,47 @@ LEGO_BOX = (-1.5, -1.5, -1.5, 1.5, 1.5, 1.5)
 CPU_CACHE = 32 << 20  # what PoCL reports for the AMD EPYC here: 2^18 rows fit it
 
 
-@pytest.mark.parametrize("size, cache, finest, table, grid, steps", [
-    (100, None, 256, 17, 64, 512),      # the values tuned on lego 100x100
-    (200, None, 512, 18, 64, 512),
-    (800, None, 2048, 19, 128, 1024),   # instant-ngp's for NeRF-synthetic
-    (100, CPU_CACHE, 256, 17, 64, 512),
-    (200, CPU_CACHE, 512, 18, 64, 512),
-    (800, CPU_CACHE, 1024, 18, 64, 512),  # what the 2^18-row table holds
-    (800, 16 << 20, 1024, 17, 64, 512),   # half the cache: 2^17 rows
-    (800, 1 << 20, 1024, 17, 64, 512),    # a core's L2: the table stays at 2^17
-    (800, 256 << 20, 2048, 19, 128, 1024),  # a cache that holds the 2^19 rows
+# samples: a step's, about 3 corner reads of each table row (1.5 M rows for
+# 2^17 and 256, 1.6 M for 2^17 and 1024, 2.9 M / 3.1 M for 2^18 and 512 / 1024,
+# 6.1 M for 2^19 and 2048)
+@pytest.mark.parametrize("size, cache, finest, table, grid, steps, samples", [
+    (100, None, 256, 17, 64, 512, 1 << 15),      # the values tuned on lego 100x100
+    (200, None, 512, 18, 64, 512, 1 << 16),
+    (800, None, 2048, 19, 128, 1024, 1 << 17),   # instant-ngp's for NeRF-synthetic
+    (100, CPU_CACHE, 256, 17, 64, 512, 1 << 15),
+    (200, CPU_CACHE, 512, 18, 64, 512, 1 << 16),
+    (800, CPU_CACHE, 1024, 18, 64, 512, 1 << 16),  # what the 2^18-row table holds
+    (800, 16 << 20, 1024, 17, 64, 512, 1 << 15),   # half the cache: 2^17 rows
+    (800, 1 << 20, 1024, 17, 64, 512, 1 << 15),    # a core's L2: the table stays at 2^17
+    (800, 256 << 20, 2048, 19, 128, 1024, 1 << 17),  # a cache that holds the 2^19 rows
 ])
 def test_resolution_follows_the_pixel_footprint_and_the_cache(size, cache, finest, table,
-                                                              grid, steps):
+                                                              grid, steps, samples):
     train = lego_like(size)
     bounds = SceneBounds(LEGO_BOX, 2.0, 6.0)
     assert box_cells(train, bounds) == pytest.approx(size * 1.034, rel=0.01)  # 3 / footprint
     derived = data_defaults("ngp", train, bounds, cache)
     assert derived == {"model_config": {"max_resolution": finest, "log2_table_size": table},
-                       "grid_resolution": grid, "march_steps_per_diagonal": steps}
+                       "grid_resolution": grid, "march_steps_per_diagonal": steps,
+                       "target_samples": samples}
     contracted = data_defaults("ngp", train, SceneBounds(LEGO_BOX, 2.0, 6.0, contraction=True),
                                cache)
     # twice what the images resolve, within what the table holds
     assert contracted["model_config"]["max_resolution"] == min(
         2 * finest, 1 << (contracted["model_config"]["log2_table_size"] + 3) // 2)
     assert data_defaults("tiny", train, bounds) == {}
+
+
+def test_samples_per_step_follow_the_table_rows_within_bounds():
+    levels = 16
+    # 3 reads of each row by the 8 corners on each level of the samples
+    assert samples_per_step(8 * levels * (1 << 16) // 3, levels) == 1 << 16
+    assert samples_per_step(8 * levels * (1 << 17) // 3, levels) == 1 << 17
+    # the nearest power of two in log2: 2^16.4 -> 2^16, 2^16.6 -> 2^17
+    assert samples_per_step(int(8 * levels * 2 ** 16.4 / 3), levels) == 1 << 16
+    assert samples_per_step(int(8 * levels * 2 ** 16.6 / 3), levels) == 1 << 17
+    assert samples_per_step(1000, levels) == 1 << 15  # never below: launches dominate
+    assert samples_per_step(1 << 40, levels) == 1 << 18
 
 
 def test_a_table_set_by_hand_bounds_the_finest_level():

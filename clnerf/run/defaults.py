@@ -38,7 +38,19 @@ foreground, the box, is half of it) takes:
 - ``march_steps_per_diagonal``: the power of two at or above 4 cells, but
   at most half the finest level, within [512, 1024], so a march step stays
   near a pixel footprint and a finest cell (512 tuned on lego 100x100, 1024
-  instant-ngp's sqrt(3)/1024 of its unit cube with its 2048 level).
+  instant-ngp's sqrt(3)/1024 of its unit cube with its 2048 level);
+- ``target_samples`` (samples per step): in proportion to the table's
+  rows, so that a step's samples read each row at about ROW_TOUCHES of
+  their 8 L cell corners (:func:`samples_per_step`): 2^16 for the 3.1 M
+  rows of lego 800x800 and fern (2^18, 1024), 2^15 for the 1.5 M of lego
+  100x100 (2^17, 256). Smaller batches learn more per sample (lego
+  800x800: 8000 steps of 2^15 samples 29.94 dB, 4000 of 2^16 29.55), but
+  every step also pays for Adam over the whole table (4.5 ms of a 2^16
+  step's 89 ms there) and its launches: with a large table halving the
+  batch left the PSNR at five minutes level (29.61 against 29.71) and at
+  120 s lower (27.0 against 28.0); with the small one it gained 2.0, 0.9
+  and 0.3 dB at 30, 60 and 120 s (29.76, 31.32, 31.86 against 27.78,
+  30.39, 31.61). Never below 2^15: 2^14 ran 0.62x the samples/s.
 
 Five minutes of training on two CPU cores with a table within the cache,
 against the settings from the footprint alone (2^19 rows, 2048, 128^3):
@@ -51,6 +63,7 @@ finest level derived for it).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -61,6 +74,8 @@ MIN_MAX_RESOLUTION, MAX_MAX_RESOLUTION = 128, 4096
 BASE_TABLE_LOG2, BASE_TABLE_RESOLUTION, MAX_TABLE_LOG2 = 17, 256, 19
 COARSE_GRID_RESOLUTION, FINE_GRID_RESOLUTION = 64, 128  # occupancy cells per axis
 MIN_STEPS, MAX_STEPS = 512, 1024
+ROW_TOUCHES = 3  # cell-corner reads of a table row per training step, on average
+MIN_TARGET, MAX_TARGET = 1 << 15, 1 << 18  # samples per training step
 
 
 def pixel_footprint(train, bounds: SceneBounds) -> float:
@@ -132,7 +147,19 @@ def data_defaults(model: str, train, bounds: SceneBounds, cache_bytes: int | Non
     finest = given.get("max_resolution", min(resolved, 1 << ((table + 3) // 2)))
     steps = int(np.clip(min(power_of_two_at_least(4 * cells), finest // 2),
                         MIN_STEPS, MAX_STEPS))
+    rows = dataclasses.replace(model_config, max_resolution=finest,
+                               log2_table_size=table).hash_config().n_rows
     return {"model_config": {"max_resolution": finest, "log2_table_size": table},
             "grid_resolution": (COARSE_GRID_RESOLUTION if table < MAX_TABLE_LOG2
                                 else FINE_GRID_RESOLUTION),
-            "march_steps_per_diagonal": steps}
+            "march_steps_per_diagonal": steps,
+            "target_samples": samples_per_step(rows, model_config.n_levels)}
+
+
+def samples_per_step(rows: int, n_levels: int) -> int:
+    """The samples a training step aims at (``target_samples``) for a hash
+    table of ``rows`` rows over ``n_levels`` levels: the power of two nearest
+    to ROW_TOUCHES rows / (8 n_levels), the samples whose cell corners touch
+    each row about ROW_TOUCHES times, within [MIN_TARGET, MAX_TARGET]."""
+    wanted = ROW_TOUCHES * rows / (8 * n_levels)
+    return int(np.clip(1 << round(math.log2(wanted)), MIN_TARGET, MAX_TARGET))
