@@ -174,6 +174,7 @@ def test_samples_per_step_follow_the_table_rows_within_bounds():
     assert samples_per_step(int(8 * levels * 2 ** 16.4 / 3), levels) == 1 << 16
     assert samples_per_step(int(8 * levels * 2 ** 16.6 / 3), levels) == 1 << 17
     assert samples_per_step(1000, levels) == 1 << 15  # never below: launches dominate
+    assert samples_per_step(1, levels) == 1 << 15
     assert samples_per_step(1 << 40, levels) == 1 << 18
 
 

@@ -46,11 +46,12 @@ foreground, the box, is half of it) takes:
   100x100 (2^17, 256). Smaller batches learn more per sample (lego
   800x800: 8000 steps of 2^15 samples 29.94 dB, 4000 of 2^16 29.55), but
   every step also pays for Adam over the whole table (4.5 ms of a 2^16
-  step's 89 ms there) and its launches: with a large table halving the
-  batch left the PSNR at five minutes level (29.61 against 29.71) and at
-  120 s lower (27.0 against 28.0); with the small one it gained 2.0, 0.9
-  and 0.3 dB at 30, 60 and 120 s (29.76, 31.32, 31.86 against 27.78,
-  30.39, 31.61). Never below 2^15: 2^14 ran 0.62x the samples/s.
+  step's 89 ms there) and its launches. Halving the batch from 2^16: at
+  800x800 with 3.1 M rows, 1 dB lower at 120 s (27.0 against 28.0); with
+  2^17 rows there (1.6 M), level at five minutes (29.61 against 29.71); at
+  100x100 (1.5 M), 2.0, 0.9 and 0.3 dB higher at 30, 60 and 120 s (29.76,
+  31.32, 31.86 against 27.78, 30.39, 31.61). Never below 2^15: 2^14 ran
+  0.62x the samples/s.
 
 Five minutes of training on two CPU cores with a table within the cache,
 against the settings from the footprint alone (2^19 rows, 2048, 128^3):
@@ -162,4 +163,4 @@ def samples_per_step(rows: int, n_levels: int) -> int:
     to ROW_TOUCHES rows / (8 n_levels), the samples whose cell corners touch
     each row about ROW_TOUCHES times, within [MIN_TARGET, MAX_TARGET]."""
     wanted = ROW_TOUCHES * rows / (8 * n_levels)
-    return int(np.clip(1 << round(math.log2(wanted)), MIN_TARGET, MAX_TARGET))
+    return int(np.clip(1 << max(0, round(math.log2(wanted))), MIN_TARGET, MAX_TARGET))
