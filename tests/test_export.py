@@ -548,16 +548,20 @@ def test_builtin_surface_distance_is_the_distance_to_the_nearest_surface(rng):
 
 # -- a trained run, end to end -------------------------------------------------
 
-TRAIN_STEPS = 150  # model ngp on the built-in scene
+TRAIN_STEPS = 300  # model ngp on the built-in scene (2^15 samples a step)
 MESH_RESOLUTION = 128
 SEEN_VIEWS = "::4"  # every 4th training view decides what is seen (22 of 87)
-# Bounds, as fractions of the box diagonal, 1.5x what 150 steps measured
-# (19.4 dB): mesh vertices to the true surfaces 0.023 (95th percentile),
-# true surfaces to the mesh 0.028, points 0.024; depth maps: silhouettes
-# agreeing on 98.1% of the pixels, depth errors 0.012 (median) and 0.063
-# (90th percentile). A 5-minute model reaches 0.0085 and 0.0033 for the mesh
-# (README). A misplaced lattice or mesh (an axis swapped or flipped, a
-# wrong scale) is off by a tenth of the diagonal or more.
+# Bounds, as fractions of the box diagonal, 1.5x what 150 steps of 2^16
+# samples measured (19.4 dB): mesh vertices to the true surfaces 0.023 (95th
+# percentile), true surfaces to the mesh 0.028, points 0.024; depth maps:
+# silhouettes agreeing on 98.1% of the pixels, depth errors 0.012 (median)
+# and 0.063 (90th percentile). The same samples in 300 steps of 2^15 (the
+# built-in scene's default since the samples a step follow the table; 150
+# of them left the silhouettes agreeing on 95.6%, below the bound) measure
+# 20.8 dB, 0.013, 0.010, 0.012, 98.6%, 0.0087 and 0.029. A 5-minute model
+# reaches 0.0085 and 0.0033 for the mesh (README). A misplaced lattice or
+# mesh (an axis swapped or flipped, a wrong scale) is off by a tenth of the
+# diagonal or more.
 ACCURACY_P95, COMPLETENESS_P95, POINTS_P95 = 0.035, 0.042, 0.036
 MASK_AGREEMENT, DEPTH_MEDIAN, DEPTH_P90 = 0.96, 0.018, 0.095
 
