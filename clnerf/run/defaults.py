@@ -47,8 +47,11 @@ foreground, the box, is half of it) takes:
   800x800: 8000 steps of 2^15 samples 29.94 dB, 4000 of 2^16 29.55), but
   every step also pays for Adam over the whole table (4.5 ms of a 2^16
   step's 89 ms there) and its launches. Halving the batch from 2^16: at
-  800x800 with 3.1 M rows, 1 dB lower at 120 s (27.0 against 28.0); with
-  2^17 rows there (1.6 M), level at five minutes (29.61 against 29.71); at
+  800x800 with 3.1 M rows, 1 dB lower at 120 s in one run (27.0 against
+  28.0, but only 1.23x the steps where a settled step takes 0.55x the
+  time) and level at five minutes (30.96 against 30.85 dB on 20 test
+  views, 5794 against 3510 steps); with 2^17 rows there (1.6 M), level at
+  five minutes (29.61 against 29.71); at
   100x100 (1.5 M), 2.0, 0.9 and 0.3 dB higher at 30, 60 and 120 s (29.76,
   31.32, 31.86 against 27.78, 30.39, 31.61). Never below 2^15: 2^14 ran
   0.62x the samples/s.
