@@ -46,15 +46,14 @@ foreground, the box, is half of it) takes:
   100x100 (2^17, 256). Smaller batches learn more per sample (lego
   800x800: 8000 steps of 2^15 samples 29.94 dB, 4000 of 2^16 29.55), but
   every step also pays for Adam over the whole table (4.5 ms of a 2^16
-  step's 89 ms there) and its launches. Halving the batch from 2^16: at
-  800x800 with 3.1 M rows, 1 dB lower at 120 s in one run (27.0 against
-  28.0, but only 1.23x the steps where a settled step takes 0.55x the
-  time) and level at five minutes (30.96 against 30.85 dB on 20 test
-  views, 5794 against 3510 steps); with 2^17 rows there (1.6 M), level at
-  five minutes (29.61 against 29.71); at
-  100x100 (1.5 M), 2.0, 0.9 and 0.3 dB higher at 30, 60 and 120 s (29.76,
-  31.32, 31.86 against 27.78, 30.39, 31.61). Never below 2^15: 2^14 ran
-  0.62x the samples/s.
+  step's 89 ms there) and its launches. Halving the batch from 2^16:
+  at 100x100 (1.5 M rows), 2.0, 0.9 and 0.3 dB higher at 30, 60 and 120 s
+  (29.76, 31.32, 31.86 against 27.78, 30.39, 31.61); at 800x800 with 3.1 M
+  rows, level at five minutes (30.96 against 30.85 dB on 20 test views,
+  5794 against 3510 steps) and 1 dB lower at 120 s in one run (27.0
+  against 28.0, but only 1.23x the steps where a settled step takes 0.55x
+  the time); with 2^17 rows there (1.6 M), level at five minutes (29.61
+  against 29.71). Never below 2^15: 2^14 ran 0.62x the samples/s.
 
 Five minutes of training on two CPU cores with a table within the cache,
 against the settings from the footprint alone (2^19 rows, 2048, 128^3):
@@ -79,7 +78,7 @@ BASE_TABLE_LOG2, BASE_TABLE_RESOLUTION, MAX_TABLE_LOG2 = 17, 256, 19
 COARSE_GRID_RESOLUTION, FINE_GRID_RESOLUTION = 64, 128  # occupancy cells per axis
 MIN_STEPS, MAX_STEPS = 512, 1024
 ROW_TOUCHES = 3  # cell-corner reads of a table row per training step, on average
-MIN_TARGET, MAX_TARGET = 1 << 15, 1 << 18  # samples per training step
+MIN_TARGET_LOG2, MAX_TARGET_LOG2 = 15, 18  # samples per training step, log2
 
 
 def pixel_footprint(train, bounds: SceneBounds) -> float:
@@ -164,6 +163,7 @@ def samples_per_step(rows: int, n_levels: int) -> int:
     """The samples a training step aims at (``target_samples``) for a hash
     table of ``rows`` rows over ``n_levels`` levels: the power of two nearest
     to ROW_TOUCHES rows / (8 n_levels), the samples whose cell corners touch
-    each row about ROW_TOUCHES times, within [MIN_TARGET, MAX_TARGET]."""
+    each row about ROW_TOUCHES times, within 2^MIN_TARGET_LOG2 and
+    2^MAX_TARGET_LOG2."""
     wanted = ROW_TOUCHES * rows / (8 * n_levels)
-    return int(np.clip(1 << max(0, round(math.log2(wanted))), MIN_TARGET, MAX_TARGET))
+    return 1 << int(np.clip(round(math.log2(wanted)), MIN_TARGET_LOG2, MAX_TARGET_LOG2))
