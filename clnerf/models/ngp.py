@@ -43,10 +43,16 @@ class NGPConfig:
     min_resolution: int = 16  # cells per axis of the coarsest level
     max_resolution: int = 256  # cells per axis of the finest level (lego 100x100: 256
     # reached 32.4 dB in 120 s where 512 reached 31.5; 128 did as well as 256)
-    density_width: int = 64  # hidden width of the density network (one hidden layer)
+    # Smaller networks than instant-ngp's (64 wide, two hidden colour layers):
+    # on a CPU those took half of a training step's time, and the steps the
+    # smaller ones free learn more than the width did. Lego, PSNR after 30 /
+    # 60 / 120 s (README, "Smaller networks"): 100x100 31.18 / 32.18 / 32.45 dB
+    # against 30.55 / 31.60 / 32.07, 800x800 25.61 / 27.78 / 29.28 against
+    # 23.98 / 26.66 / 28.60.
+    density_width: int = 32  # hidden width of the density network (one hidden layer)
     geo_features: int = 16  # density network outputs; feature 0 is the raw density
     colour_width: int = 64  # hidden width of the colour network
-    colour_depth: int = 2  # hidden layers of the colour network
+    colour_depth: int = 1  # hidden layers of the colour network
     density: str = "trunc_exp"  # density activation: trunc_exp, softplus or relu
     density_bias: float = 0.0  # added to the raw density before the activation
 
