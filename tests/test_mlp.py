@@ -521,9 +521,10 @@ def test_broken_fused_kernel_is_caught(rt, rng, mutation):
 
 
 def test_fused_mlp_falls_back_to_layers_where_its_staging_does_not_fit(rt, monkeypatch):
-    """ngp's colour network stages 294 real16s per sample block in its fused
-    backward: 36.75 KiB in float64, over a 32 KiB local memory (Oclgrind's;
-    many GPUs have 32-48 KiB). Such a device runs it layer by layer."""
+    """A colour network of two 64-wide hidden layers (model ngp's until
+    88eb374) stages 294 real16s per sample block in its fused backward:
+    36.75 KiB in float64, over a 32 KiB local memory (Oclgrind's; many GPUs
+    have 32-48 KiB). Such a device runs it layer by layer."""
     import types
 
     from clnerf.stages.mlp import FusedMLPKernels

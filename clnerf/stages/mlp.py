@@ -386,8 +386,9 @@ class FusedMLPKernels(Stage):
     @classmethod
     def fits(cls, rt, dtype, config: MLPConfig) -> bool:
         """Whether one sample block of the backward's staging fits the
-        device's local memory (ngp's colour network in float64 takes 36.75
-        KiB: more than Oclgrind's 32 KiB, or many GPUs' 32-48 KiB)."""
+        device's local memory (a colour network of two 64-wide hidden
+        layers takes 36.75 KiB in float64: more than Oclgrind's 32 KiB, or
+        many GPUs' 32-48 KiB)."""
         stage_bytes = min(STAGE_BYTES, rt.device.local_mem_size)
         return cls.staged_rows(config) * BLOCK * np.dtype(dtype).itemsize <= stage_bytes
 
