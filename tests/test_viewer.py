@@ -20,7 +20,7 @@ from clnerf.run.saved import load_saved_model
 from clnerf.view import viewer as viewer_module
 from clnerf.view.cameras import CAMERAS_FILE, TrainingCameras, ViewCamera, viser_pose
 from clnerf.view.frames import FrameJob, RenderBudget, display_image
-from clnerf.view.viewer import ClientView, TrainingView, page_url
+from clnerf.view.viewer import ClientView, TrainingView, Viewer, page_url
 
 from test_cli import trained  # noqa: F401  (a short tiny run, the fixture)
 
@@ -166,6 +166,59 @@ def test_viewing_between_steps_leaves_training_bit_for_bit_as_it_was(tmp_path, m
                  *((plain["grid"][k], viewed["grid"][k]) for k in plain["grid"])]:
         np.testing.assert_array_equal(a, b)
     assert "viewer at http://127.0.0.1:" in capsys.readouterr().err
+
+
+class OneBatchPerCall:
+    """A render budget with room for one batch each time it is refilled
+    (as a training run's share allows between two steps)."""
+
+    def __init__(self):
+        self.room = True
+
+    def available(self) -> bool:
+        return self.room
+
+    def spend(self, seconds: float):
+        self.room = False
+
+
+def test_a_new_page_gets_a_frame_while_another_client_refines(rt, trained):
+    """One batch a call, and a first client that always waits for a frame
+    (the model moves on every call, its full frame takes several batches):
+    a page that connects gets its first frame at the next call, and from
+    then on the two are served in turn."""
+    model = load_saved_model(rt, trained)
+    viewer = Viewer(model.renderer(), model.background, model.scene["camera"], None,
+                    "127.0.0.1", 0, "clnerf test")
+    try:
+        viewer.budget = OneBatchPerCall()
+        pose = look_at(np.array([[0.0, -4.0, 1.5]]), np.zeros(3))[0].astype(np.float64)
+
+        def connect(key: int, width: int, height: int) -> FakeClient:
+            client = FakeClient()
+            viewer._clients[key] = ClientView(
+                client, mode=Recorder("RGB"), frame_camera=Recorder(), status=Recorder(),
+                camera=ViewCamera(pose, 0.8, width, height), version=1)
+            return client
+
+        def serve(calls: int):
+            for _ in range(calls):
+                viewer.model_step += 1
+                viewer.budget.room = True
+                assert viewer.service()
+
+        refining = connect(0, 320, 240)  # 76800 rays: 10 batches a full frame
+        serve(8)  # past its first frames (1/16, 1/8, 1/4, 1/2), into full ones
+        assert len(refining.scene.frames) == 4
+        new = connect(1, 64, 48)  # 3072 rays: one batch a frame of any scale
+        serve(1)
+        assert len(new.scene.frames) == 1
+        served = viewer._clients[0].served_at
+        serve(6)  # in turn: three batches each, a frame each for the new page
+        assert len(new.scene.frames) == 4
+        assert viewer._clients[0].served_at > served
+    finally:
+        viewer.close()
 
 
 def test_a_failing_viewer_stops_itself_not_the_run(capsys):

@@ -101,6 +101,7 @@ class ClientView:
     camera: ViewCamera | None = None
     version: int = 0  # incremented by every camera message
     moved_at: float = 0.0  # monotonic time of the last one
+    served_at: float = 0.0  # monotonic time of the last batch rendered for it
     job: FrameJob | None = None
     shown: Shown | None = None
     frustums: list = field(default_factory=list)
@@ -214,10 +215,11 @@ class Viewer:
 
     def service(self) -> bool:
         """Render one batch of rays for each client that waits for a frame,
-        while the budget allows; send the frames that are done. Returns
-        whether anything was rendered."""
+        while the budget allows, the most urgent first (:meth:`_urgency`);
+        send the frames that are done. Returns whether anything was
+        rendered."""
         with self._lock:
-            views = list(self._clients.values())
+            views = sorted(self._clients.values(), key=self._urgency)
         worked = False
         for view in views:
             if not self.budget.available():
@@ -234,13 +236,27 @@ class Viewer:
                 view.job, view.shown, took = None, Shown(*job.key), 0.0
                 with contextlib.suppress(Exception):
                     view.status.content = f"frame failed: {type(exc).__name__}: {exc}"
-            self.budget.spend(time.monotonic() - start)
+            view.served_at = time.monotonic()
+            self.budget.spend(view.served_at - start)
             if took > 0:
                 per_ray = took / rays
                 self._seconds_per_ray = (per_ray if self._seconds_per_ray is None
                                          else 0.7 * self._seconds_per_ray + 0.3 * per_ray)
             worked = True
         return worked
+
+    @staticmethod
+    def _urgency(view: ClientView) -> tuple[bool, float]:
+        """The order in which clients are served (called under the lock):
+        first those whose screen does not show their camera and mode yet (a
+        new page, a camera that moved), then those that wait for a finer
+        frame or one of a newer model; within each, the one served longest
+        ago. A budget that allows one batch at a time thus still reaches
+        every client: one that keeps refining never starves a page that
+        has no frame yet."""
+        shown = view.shown
+        behind = shown is None or shown.version != view.version or shown.mode != view.mode.value
+        return not behind, view.served_at
 
     def _job_for(self, view: ClientView) -> FrameJob | None:
         """The frame to work on for ``view``: the one under way, unless its
