@@ -489,6 +489,11 @@ class PendingRead:
         self.event.wait()
         return self.host
 
+    def arrived(self) -> np.ndarray | None:
+        """The host copy if the copy is done, else None (never waits)."""
+        done = self.event.command_execution_status == cl.command_execution_status.COMPLETE
+        return self.host if done else None
+
 
 _DEFAULT: dict = {}
 

@@ -373,6 +373,7 @@ def test_training_step_broken_down_by_stage(quick):
         assert stages["mlp"]["metric"] == "gflops" and finite_positive(stages["mlp"]["rate"])
         assert 0 < stages["mlp"]["fraction_of_ceiling"] < 1.5, model
         assert finite_positive(e["samples_per_s"]) and e["samples_per_step"] > 0
+        assert e["samples_per_step"] <= e["slots_per_step"], model  # samples, not padding
         assert f"### One training step of {model}" in text
         largest = max((ms, name) for s in e["stages"] for name, ms in s["kernels"].items())
         assert f"Largest kernels (ms per step): {largest[1]} {largest[0]:.3g}" in text
@@ -395,6 +396,8 @@ def test_step_line_names_the_cut_steps():
     assert ("60000 network samples (2 of the 50 steps cut behind their opaque fronts, "
             "from 60000 marched samples each), 50.0 ms wall") in line
     assert "cut" not in step_markdown({**entry, "cut_steps": 0, "marched_per_step": 0.0})[2]
+    padded = step_markdown({**entry, "slots_per_step": 67200.0})[2]
+    assert "60000 network samples in 67200 slots (2 of the 50 steps cut" in padded
 
 
 @pytest.mark.parametrize("flags, warmup", [([], 300), (["--quick"], 30),

@@ -26,6 +26,20 @@ def test_fifty_kernel_steps_reduce_the_loss(rt):
     assert last < 0.6 * first, (first, last)
 
 
+def small_ngp_trainer(rt, monkeypatch, cut: bool) -> Trainer:
+    """The ngp recipe on the built-in scene, small (a 2^12-row table of 4
+    levels, a 32^3 grid updated every 4 steps), its batch cut every step
+    (cut) or only at step 0."""
+    scene = load_dataset(None, progress=False)
+    bounds = SceneBounds(tuple(scene.aabb_min) + tuple(scene.aabb_max), scene.near, scene.far)
+    config = TrainConfig.for_model("ngp", batch_rays=512, target_samples=1 << 13,
+                                   grid_resolution=32, grid_update_every=4,
+                                   model_config={"log2_table_size": 12, "n_levels": 4})
+    monkeypatch.setattr(step_module, "CUT_PAYS", 1.0 if cut else 0.0)
+    monkeypatch.setattr(step_module, "CUT_RECHECK", 10**9)  # step 0 is still cut
+    return Trainer(rt, scene.train, bounds, scene.background, config)
+
+
 @pytest.mark.parametrize("cut", [True, False])
 def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch, cut):
     """No host read in the steady-state step (issue 15): with the ngp recipe
@@ -38,14 +52,8 @@ def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch, cut):
     reaches before that earlier step's network work. Without a cut (a scene
     that keeps most of its samples is cut only every CUT_RECHECK steps; here
     every step is cut, or none) a step enqueues and waits for one read."""
-    scene = load_dataset(None, progress=False)
-    bounds = SceneBounds(tuple(scene.aabb_min) + tuple(scene.aabb_max), scene.near, scene.far)
-    config = TrainConfig.for_model("ngp", batch_rays=512, target_samples=1 << 13,
-                                   grid_resolution=32, grid_update_every=4,
-                                   model_config={"log2_table_size": 12, "n_levels": 4})
-    monkeypatch.setattr(step_module, "CUT_PAYS", 1.0 if cut else 0.0)
-    monkeypatch.setattr(step_module, "CUT_RECHECK", 10**9)  # step 0 is still cut
-    trainer = Trainer(rt, scene.train, bounds, scene.background, config)
+    trainer = small_ngp_trainer(rt, monkeypatch, cut)
+    config = trainer.config
     for _ in range(12):  # past the grid's warm-up; the buffers have grown
         trainer.step()
     rt.finish()
@@ -91,3 +99,22 @@ def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch, cut):
     assert trainer.cut_overflows == 0
     loss, _ = trainer.last_loss()
     assert np.isfinite(loss)
+
+
+@pytest.mark.parametrize("cut", [True, False])
+def test_samples_seen_counts_samples_not_padding(rt, monkeypatch, cut):
+    """samples_seen adds a cut step's kept samples, not the slots its
+    network pass runs over (CUT_ROOM times the expected count, rounded up to
+    whole blocks), and an uncut step's marched samples, not its slots
+    rounded up to a block: once the queue is done it holds every step's."""
+    trainer = small_ngp_trainer(rt, monkeypatch, cut)
+    samples, slots = [], []
+    for _ in range(20):
+        trainer.step()
+        rays = trainer._current.rays
+        slots.append(rays.slots)
+        samples.append(int((rays.kept if rays.kept is not None else rays.total).result()[0]))
+    trainer.last_loss()  # the queue is done
+    assert trainer.cuts == (20 if cut else 1)
+    counted = sum(map(min, samples, slots))
+    assert trainer.samples_seen == counted < sum(slots), (samples, slots)

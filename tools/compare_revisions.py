@@ -19,7 +19,9 @@ settings). Each step is waited for, as ``clnerf train`` does when it logs;
 the first, which builds the kernels, does not count as training time;
 evaluations (every ``--eval-every-s`` seconds of training, and at 30, 60
 and 120 s) do not count as training time. Prints one JSON line per run and
-the medians: network samples/s (those the field ran over), samples covered/s
+the medians: network samples/s (the samples the field trained, not the padding
+slots a cut step's network pass also runs over, which this tree counted too
+until the commit after 540cf54: ~11% more), samples covered/s
 (a step that cuts its batch behind the opaque fronts covers its marched
 samples: the network ran over the kept ones, the density pass ruled out the
 rest; other steps cover their network samples), rays/s, PSNR at 30/60/120 s,
@@ -81,14 +83,15 @@ trainer = backend.trainer
 while train_s < seconds:
     step_rays = getattr(trainer, "batch_rays", config.batch_rays)  # this step's, nearly
     marched = getattr(trainer, "samples_marched", 0)  # revisions that cut: marched of cuts
+    network = backend.samples
     start = time.perf_counter()
     backend.step(min(train_s / budget, 1.0)) if budget else backend.step()
     if backend.steps == 1:  # builds the kernels (PoCL caches them for later rounds)
         continue
     train_s += time.perf_counter() - start
-    samples += trainer.renderer.n_evaluated
+    samples += backend.samples - network
     cut = getattr(trainer, "samples_marched", 0) - marched
-    covered += cut or trainer.renderer.n_evaluated
+    covered += cut or backend.samples - network
     rays += step_rays
     if (every_s and train_s >= next_eval) or (marks and train_s >= marks[0]):
         while marks and train_s >= marks[0]:

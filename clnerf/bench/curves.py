@@ -12,7 +12,7 @@ samples.
 
 Every model trains with its own settings (``TrainConfig.for_model``) and
 the torch version with the same ones. A backend offers ``backend`` (its
-name), ``steps``, ``samples`` (network samples evaluated so far), ``step()``
+name), ``steps``, ``samples`` (network samples trained so far), ``step()``
 (one training step, finished when it returns) and ``render(pose,
 intrinsics, height, width) -> float [H, W, 3]``.
 """
@@ -58,18 +58,22 @@ class OpenCLBackend:
         self.trainer = Trainer(rt, dataset.train, bounds, dataset.background, config)
         self.renderer = view_renderer(rt, self.trainer.field, bounds, config, self.trainer.grid)
         self.background = dataset.background
-        self.samples = 0  # network samples of all steps so far
 
     @property
     def steps(self) -> int:
         return self.trainer.step_count
+
+    @property
+    def samples(self) -> int:
+        """Network samples of all steps so far (:attr:`Trainer.samples_seen`:
+        exact here, each step having been waited for)."""
+        return self.trainer.samples_seen
 
     def step(self, progress: float | None = None):
         """One step, waited for; ``progress`` as :meth:`Trainer.step` takes it
         (the share of a budget spent; None: the schedule of decay_steps)."""
         self.trainer.step(progress)
         loss, _ = self.trainer.last_loss()  # waits for the step
-        self.samples += self.trainer.renderer.n_evaluated
         if not np.isfinite(loss):
             raise FloatingPointError(f"opencl training loss became {loss} at step {self.steps}")
 

@@ -137,6 +137,15 @@ def _cuts(entry: dict) -> str:
             f"from {marched:.0f} marched samples each)")
 
 
+def _padding(entry: dict) -> str:
+    """The slots the network ran over beyond its samples (a cut's room; bench
+    JSON of revisions before slots_per_step: not known)."""
+    slots = entry.get("slots_per_step")
+    if not slots or slots <= entry["samples_per_step"]:
+        return ""
+    return f" in {slots:.0f} slots"
+
+
 LARGEST_KERNELS = 6  # named below a step's table
 
 
@@ -146,7 +155,7 @@ def step_markdown(entry: dict) -> list[str]:
             f"{entry['height']}x{entry['width']}, {entry['dtype']})", "",
             f"Mean of {entry['steps']} steps after {entry['warmup_steps']}: "
             f"{entry['rays_per_step']} rays, {entry['samples_per_step']:.0f} network samples"
-            + _cuts(entry) + ", "
+            + _padding(entry) + _cuts(entry) + ", "
             f"{entry['wall_ms']:.1f} ms wall ({entry['samples_per_s'] / 1e3:.0f}k samples/s): "
             f"kernels {entry['kernel_ms']:.1f} ms, device waiting for the host "
             f"{entry['idle_ms']:.1f} ms ({100 * entry['idle_ms'] / entry['wall_ms']:.1f}%).", ""]

@@ -101,8 +101,8 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     for _ in range(warmup):
         trainer.step()
     rt.finish()
-    samples_before, marched_before, cuts_before = (trainer.samples_seen,
-                                                   trainer.samples_marched, trainer.cuts)
+    samples_before, slots_before, marched_before, cuts_before = (
+        trainer.samples_seen, trainer.network_slots, trainer.samples_marched, trainer.cuts)
     start = time.perf_counter()
     with rt.recording() as events:
         for _ in range(plan.steps):
@@ -110,6 +110,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
         rt.finish()
     wall = time.perf_counter() - start
     samples = (trainer.samples_seen - samples_before) / plan.steps
+    slots = (trainer.network_slots - slots_before) / plan.steps  # what the kernels ran over
     marched = (trainer.samples_marched - marched_before) / plan.steps  # by cut density passes
     cut_steps = trainer.cuts - cuts_before
     seconds: dict[str, float] = defaultdict(float)
@@ -132,14 +133,15 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
                                                                  key=lambda kv: -kv[1])}}
         if stage in work:
             metric, per_sample, per_marched = work[stage]
-            rate = (per_sample * samples + per_marched * marched) / seconds[stage] * 1e-9
+            rate = (per_sample * slots + per_marched * marched) / seconds[stage] * 1e-9
             entry.update(metric=metric, rate=rate,
                          fraction_of_ceiling=rate / ceiling[metric] if ceiling[metric] else None)
         stages.append(entry)
     return {"model": model, "dataset": dataset.name, "height": dataset.height,
             "width": dataset.width, "dtype": config.dtype, "warmup_steps": warmup,
             "steps": plan.steps, "rays_per_step": trainer.batch_rays,
-            "samples_per_step": samples, "marched_per_step": marched, "cut_steps": cut_steps,
+            "samples_per_step": samples, "slots_per_step": slots, "marched_per_step": marched,
+            "cut_steps": cut_steps,
             "samples_per_s": samples / wall_s,
             "wall_ms": 1e3 * wall_s, "kernel_ms": 1e3 * kernel_s,
             "idle_ms": 1e3 * (wall_s - kernel_s), "stages": stages}

@@ -186,6 +186,7 @@ class Renderer:
                 self._slots_per_ray = max(self._slots_per_ray, 2 * s.capacity / s.n_rays)
             if total < s.capacity or s.capacity >= most:
                 batch.slots = min(s.capacity, max(BLOCK, -(-total // BLOCK) * BLOCK))
+                batch.marched_samples = min(total, s.capacity)
             else:
                 s.grow(min(2 * s.capacity, most))
                 self._march(batch)
@@ -336,6 +337,7 @@ class RayBatch:
     buffers: BatchBuffers
     total: PendingRead | None = None  # the marched total on its way (with a grid)
     slots: int | None = None  # what evaluated_slots made of it
+    marched_samples: int | None = None  # of those slots, the ones holding samples
     samples: PackedSamples | None = None  # what cut_behind kept (None: the marched ones)
     marched: int | None = None  # the marched slots, once cut_behind cut them to `slots`
     kept: PendingRead | None = None  # the number cut_behind kept, on its way

@@ -145,7 +145,9 @@ class Trainer:
                 raise ValueError("random_background 'on' needs training images with alpha")
             self.alpha = rt.to_device(train.alpha.astype(dtype))
         self.step_count = 0
-        self.samples_seen = 0  # network samples of all steps (forward, backward, Adam)
+        self._samples_counted = 0  # network samples of the steps counted (samples_seen)
+        self._uncounted = []  # (kept PendingRead, slots) of cut steps not counted yet
+        self.network_slots = 0  # slots the network ran over: samples_seen and the padding
         self.samples_marched = 0  # marched samples of all cut steps (the density pass)
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
         self.kept_share = 1.0  # of the marched samples, by the last cut (1: none yet)
@@ -227,12 +229,42 @@ class Trainer:
             dcolor = self.appearance.backward(self.transforms, color, batch.image_index, dcolor,
                                               self.dtransforms, dcolor=b.drendered)
         self.renderer.backward(dcolor)
-        self.samples_seen += n
+        self._count_samples(batch.rays, n)
+        self.network_slots += n
         # skipped on the device if the loss is not finite (see diagnose)
         self.lr = self.schedule(self.step_count, progress if cfg.decay == "budget" else None)
         self.optimizer.step(self.lr, guard=self._loss)
         self.rt.flush()
         self.step_count += 1
+
+    @property
+    def samples_seen(self) -> int:
+        """Network samples trained so far (forward, backward and Adam): every
+        marched sample of an uncut step, the kept ones of a cut step, not the
+        padding slots its network pass also runs over (CUT_ROOM). A cut's
+        kept count is a device count: it is added once its copy to the host
+        has arrived, never waited for, so until the queue reaches the last
+        cut this lags by that step's samples (:meth:`last_loss` waits for the
+        queue)."""
+        self._count_arrived()
+        return self._samples_counted
+
+    def _count_samples(self, rays, slots: int):
+        """Count a step's network samples: the marched ones of ``rays`` (known
+        to the host already) if uncut, else its kept count, once it arrives."""
+        if rays.kept is not None:
+            self._uncounted.append((rays.kept, slots))
+        else:
+            marched = rays.marched_samples
+            self._samples_counted += slots if marched is None else marched
+        self._count_arrived()
+
+    def _count_arrived(self):
+        while self._uncounted:
+            kept = self._uncounted[0][0].arrived()
+            if kept is None:
+                return
+            self._samples_counted += min(int(kept[0]), self._uncounted.pop(0)[1])
 
     def _learn_kept_share(self, previous):
         """The share of its marched samples the cut of the step before
