@@ -21,7 +21,7 @@ evaluations (every ``--eval-every-s`` seconds of training, and at 30, 60
 and 120 s) do not count as training time. Prints one JSON line per run and
 the medians: network samples/s (the samples the field trained, not the padding
 slots a cut step's network pass also runs over, which this tree counted too
-until the commit after 540cf54: ~11% more), samples covered/s
+before 6dbeb2f: ~11% more), samples covered/s
 (a step that cuts its batch behind the opaque fronts covers its marched
 samples: the network ran over the kept ones, the density pass ruled out the
 rest; other steps cover their network samples), rays/s, PSNR at 30/60/120 s,
