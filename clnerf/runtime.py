@@ -427,6 +427,12 @@ class Runtime:
     def zeros(self, shape, dtype) -> cla.Array:
         return self.clear(self.empty(shape, dtype))
 
+    @functools.cached_property
+    def no_limit(self) -> cla.Array:
+        """int32 [1] holding 2^31 - 1: the device bound of a bounded kernel
+        (kernels/common.h, "Bounded kernels") that bounds nothing."""
+        return self.to_device(np.array([np.iinfo(np.int32).max], np.int32))
+
     def clear(self, array: cla.Array) -> cla.Array:
         """Enqueue setting every element of ``array`` to zero; returns it.
         (clEnqueueFillBuffer: ~15x faster on PoCL than pyopencl's fill kernel.)"""

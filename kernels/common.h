@@ -38,6 +38,27 @@ typedef CLNERF_CAT(REAL, 16) real16;
 #define BLOCK 16
 #define BLOCKED_INDEX(n, f, F) ((((n) / BLOCK) * (F) + (f)) * BLOCK + (n) % BLOCK)
 
+/* Bounded kernels. A kernel with an int32 [1] argument `limit` next to its
+ * sample count n computes what it would for n = min(n, limit[0]) samples and
+ * leaves the samples from there to n unread and unwritten: launches are
+ * sized for n on the host, which never waits for the count (a cut batch's
+ * kept samples, clnerf.models.renderer), and the work-items past the bound
+ * return. clnerf.stages.stage.Stage.bound passes 2^31 - 1 for no bound.
+ * They take their work-groups tail first (below): PoCL's CPU driver deals a
+ * launch's work-groups to its threads in chunks, the largest first (64 on
+ * two threads), so an empty tail dealt last left one thread with most of
+ * the work (the fused mlp_backward at half its 35k samples' bound: 2.19 ms,
+ * as long as unbounded; tail first 1.12 ms). */
+inline size_t tail_first_group_id(uint dim)
+{
+    return get_num_groups(dim) - 1 - get_group_id(dim);
+}
+
+inline size_t tail_first_global_id(uint dim)
+{
+    return tail_first_group_id(dim) * get_local_size(dim) + get_local_id(dim);
+}
+
 /* A per-lane mask of a real16 (for select and ?:), and the lanes of sample
  * block `block` that hold samples (index < n_samples): padding lanes false. */
 #ifdef REAL_IS_DOUBLE

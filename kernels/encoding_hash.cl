@@ -278,13 +278,16 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
 /* grad_table must hold zeros (or a gradient to add to). Global range
  * (work-items per level, L); work-item (item, level) does blocks
  * [item * blocks_per_item, (item + 1) * blocks_per_item). Without
- * GRAD_ATOMIC the host launches one item per level (blocks_per_item >= NB). */
-__kernel void hash_encode_backward(const int n_samples, const int blocks_per_item,
+ * GRAD_ATOMIC the host launches one item per level (blocks_per_item >= NB).
+ * Bounded by limit (int32 [1]; common.h, "Bounded kernels"). */
+__kernel void hash_encode_backward(int n_samples, const int blocks_per_item,
+                                   __global const int* restrict limit,
                                    __global const real16* restrict x,
                                    __global const real16* restrict dy,
                                    __global real* restrict grad_table)
 {
-    const int item = get_global_id(0), level = get_global_id(1);
+    n_samples = min(n_samples, limit[0]);
+    const int item = tail_first_global_id(0), level = get_global_id(1);
     const int n_blocks = (n_samples + BLOCK - 1) / BLOCK;
     const int first = item * blocks_per_item;
     const int end = min(first + blocks_per_item, n_blocks);

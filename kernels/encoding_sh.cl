@@ -12,16 +12,18 @@
  * One work-item per sample block, the 16 samples in the lanes of a real16;
  * padding samples (n >= n_samples) give 0. Rows go through real16 pointers
  * (buffers start at CL_DEVICE_MEM_BASE_ADDR_ALIGN >= sizeof(long16)).
- * d: real [NB, 3, 16]; sh: real [NB, 16, 16].
+ * Bounded by limit (common.h, "Bounded kernels").
+ * d: real [NB, 3, 16]; sh: real [NB, 16, 16]; limit: int32 [1].
  */
 
 #define SH_OUTPUTS 16
 
-__kernel void sh_encode_forward(const int n_samples,
+__kernel void sh_encode_forward(int n_samples, __global const int* restrict limit,
                                 __global const real16* restrict d,
                                 __global real16* restrict sh)
 {
-    const int block = get_global_id(0);
+    n_samples = min(n_samples, limit[0]);
+    const int block = tail_first_global_id(0);
     if (block * BLOCK >= n_samples)
         return;
     const real16 x = d[3 * block], y = d[3 * block + 1], z = d[3 * block + 2];

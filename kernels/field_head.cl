@@ -71,12 +71,13 @@ inline real16 load_lanes(const __global real *in, const int count, const int str
     return vload16(0, lanes);
 }
 
-/* Forward: one work-item per block b, samples 16 b .. 16 b + count - 1.
+/* Forward: one work-item per block b, samples 16 b .. 16 b + count - 1;
+ * bounded by limit (common.h, "Bounded kernels"), as the backward is.
  * raw_density: real [NB, Fd, 16] blocked, raw density at feature 0;
  * raw_colour: real [NB, Fc, 16] blocked, raw colour at features c0 .. c0 + 2
  * (the tiny model passes one [NB, 4, 16] buffer as both, with c0 = 1);
- * sigma: real [S];  rgb: real [S, 3] */
-__kernel void field_head_forward(const int n_samples,
+ * sigma: real [S];  rgb: real [S, 3]; limit: int32 [1] */
+__kernel void field_head_forward(int n_samples, __global const int *limit,
                                  __global const real *raw_density,
                                  const int density_features,
                                  __global const real *raw_colour,
@@ -86,7 +87,8 @@ __kernel void field_head_forward(const int n_samples,
                                  __global real *sigma,
                                  __global real *rgb)
 {
-    const int b = get_global_id(0);
+    n_samples = min(n_samples, limit[0]);
+    const int b = tail_first_global_id(0);
     const int first = b * BLOCK;
     if (first >= n_samples)
         return;
@@ -125,8 +127,8 @@ __kernel void field_head_density_forward(const int n_samples,
 
 /* d_raw_density[b, 0] (+)= dsigma * density'(x).
  * raw_density, d_raw_density: real [NB, Fd, 16];  dsigma: real [S] */
-__kernel void field_head_density_backward(const int n_samples,
-                                          const int n_blocks,
+__kernel void field_head_density_backward(int n_samples, __global const int *limit,
+                                          int n_blocks,
                                           __global const real *raw_density,
                                           const int density_features,
                                           const real density_bias,
@@ -134,7 +136,9 @@ __kernel void field_head_density_backward(const int n_samples,
                                           const int accumulate,
                                           __global real *d_raw_density)
 {
-    const int b = get_global_id(0);
+    n_samples = min(n_samples, limit[0]);
+    n_blocks = min(n_blocks, (n_samples + BLOCK - 1) / BLOCK);
+    const int b = tail_first_global_id(0);
     if (b >= n_blocks)
         return;
     const int first = b * BLOCK;
@@ -152,15 +156,17 @@ __kernel void field_head_density_backward(const int n_samples,
 
 /* d_raw_colour[b, c0 + c] = drgb[., c] * sigmoid'(y_c).
  * raw_colour, d_raw_colour: real [NB, Fc, 16];  drgb: real [S, 3] */
-__kernel void field_head_colour_backward(const int n_samples,
-                                         const int n_blocks,
+__kernel void field_head_colour_backward(int n_samples, __global const int *limit,
+                                         int n_blocks,
                                          __global const real *raw_colour,
                                          const int colour_features,
                                          const int colour_offset,
                                          __global const real *drgb,
                                          __global real *d_raw_colour)
 {
-    const int b = get_global_id(0);
+    n_samples = min(n_samples, limit[0]);
+    n_blocks = min(n_blocks, (n_samples + BLOCK - 1) / BLOCK);
+    const int b = tail_first_global_id(0);
     if (b >= n_blocks)
         return;
     const int first = b * BLOCK;

@@ -22,6 +22,9 @@
  *   STAGE_VECTORS             real16s of local memory staging one backward chunk
  * ACTIVATION selects act (ACT_NONE, ACT_RELU or ACT_SIGMOID).
  *
+ * Every kernel is bounded by limit (common.h, "Bounded kernels"); the
+ * backward's chunks past the bound write zero partial sums.
+ *
  * Fused MLP (built with N_LAYERS defined instead of ACTIVATION). A whole
  * network of at most MAX_LAYERS layers of small width runs as one forward and
  * one backward kernel; its shape is compile-time: LAYER_IN, LAYER_OUT and
@@ -322,10 +325,11 @@ INLINE void forward_accumulate(real16 acc[FWD_BLOCKS][FWD_OUTPUTS],
 __kernel void dense_forward(__global const real16 *x1, int I1,
                             __global const real16 *x2, int I2,
                             __global const real *weight, __global const real *bias,
-                            __global real16 *y, int O, int n)
+                            __global real16 *y, int O, int n, __global const int *limit)
 {
+    n = min(n, limit[0]);
     const int o0 = get_global_id(0) * FWD_OUTPUTS;
-    const int nb0 = get_global_id(1) * FWD_BLOCKS;
+    const int nb0 = tail_first_global_id(1) * FWD_BLOCKS;
     const int NB = n_blocks(n);
     if (o0 >= O || nb0 >= NB)
         return;
@@ -362,16 +366,17 @@ __kernel void dense_forward(__global const real16 *x1, int I1,
 __kernel void dense_backward(__global const real16 *dy, __global const real16 *y, int O,
                              __global const real16 *x1, int I1,
                              __global const real16 *x2, int I2,
-                             __global const real *weight, int n, int chunk_blocks,
+                             __global const real *weight, int n,
+                             __global const int *limit, int chunk_blocks,
                              __global real16 *dx1, int need_dx1,
                              __global real16 *dx2, int need_dx2, int accumulate,
                              __global real *partial_w, int w_stride,
                              __global real *partial_b, int b_stride)
 {
     __local real16 staged[STAGE_VECTORS];
-    const int I = I1 + I2, chunk = get_group_id(1);
+    const int I = I1 + I2, chunk = tail_first_group_id(1);
     const int nb_begin = chunk * chunk_blocks;
-    const int count = min(chunk_blocks, n_blocks(n) - nb_begin);
+    const int count = clamp(n_blocks(min(n, limit[0])) - nb_begin, 0, chunk_blocks);
     __local real16 *dz_s = staged, *x_s = staged + O * chunk_blocks;
     stage_output_grad(dy, y, O, ACTIVATION, nb_begin, count, chunk_blocks, dz_s);
     stage_rows(x1, I1, nb_begin, count, chunk_blocks, x_s);
@@ -458,9 +463,11 @@ __kernel void mlp_forward(__global const real16 *x, __global const real16 *extra
                           __global const real *w2, __global const real *b2,
                           __global const real *w3, __global const real *b3,
                           __global real16 *y0, __global real16 *y1,
-                          __global real16 *y2, __global real16 *y3, int n)
+                          __global real16 *y2, __global real16 *y3, int n,
+                          __global const int *limit)
 {
-    const int nb0 = get_global_id(0) * FWD_BLOCKS, NB = n_blocks(n);
+    n = min(n, limit[0]);
+    const int nb0 = tail_first_global_id(0) * FWD_BLOCKS, NB = n_blocks(n);
     if (nb0 >= NB)
         return;
     __global const real *weight[MAX_LAYERS] = {w0, w1, w2, w3};
@@ -504,7 +511,8 @@ __kernel void mlp_backward(__global const real16 *dy,
                            __global const real *w2, __global const real *w3,
                            __global const real16 *y0, __global const real16 *y1,
                            __global const real16 *y2, __global const real16 *y3,
-                           __global real16 *dx, int need_dx, int n, int chunk_blocks,
+                           __global real16 *dx, int need_dx, int n,
+                           __global const int *limit, int chunk_blocks,
                            __global real *pw0, int pw_stride0, __global real *pb0, int pb_stride0,
                            __global real *pw1, int pw_stride1, __global real *pb1, int pb_stride1,
                            __global real *pw2, int pw_stride2, __global real *pb2, int pb_stride2,
@@ -517,8 +525,8 @@ __kernel void mlp_backward(__global const real16 *dy,
     __global real *partial_b[MAX_LAYERS] = {pb0, pb1, pb2, pb3};
     const int w_stride[MAX_LAYERS] = {pw_stride0, pw_stride1, pw_stride2, pw_stride3};
     const int b_stride[MAX_LAYERS] = {pb_stride0, pb_stride1, pb_stride2, pb_stride3};
-    const int chunk = get_group_id(1), nb_begin = chunk * chunk_blocks;
-    const int count = min(chunk_blocks, n_blocks(n) - nb_begin);
+    const int chunk = tail_first_group_id(1), nb_begin = chunk * chunk_blocks;
+    const int count = clamp(n_blocks(min(n, limit[0])) - nb_begin, 0, chunk_blocks);
     const int last = N_LAYERS - 1;
 
     /* stage every layer's input and the output's dz */

@@ -93,6 +93,7 @@ class NGPField:
                                                    n_extra=SH_FEATURES), seed + 2)
         self.head = FieldHead(rt, dtype, config.density, config.density_bias)
         self._capacity = -1
+        self._limit = None  # the device bound of the last forward (kept count) or None
         # hash features of the last density() call: real [NB', L F, 16], grown on demand
         self._density_encoded = self.rt.empty((0, n_hash, BLOCK), self.dtype)
 
@@ -122,7 +123,11 @@ class NGPField:
                 (a cut batch): sample s < count[0] is its sample sources[s],
                 the rest are padding. Their hash features are then copied
                 from that call (:meth:`HashEncoding.gather`) instead of
-                encoded again; the padding gets zero features.
+                encoded again, and the rest of this forward and its backward
+                are bounded by count (kernels/common.h, "Bounded kernels"):
+                the padding, about a tenth of the slots (CUT_ROOM in
+                clnerf.run.step), costs no work; its outputs are left as
+                they were.
         Returns:
             (sigma real [n], rgb real [n, 3]), owned by the field.
         """
@@ -131,14 +136,17 @@ class NGPField:
         self._positions = positions
         if kept is None:
             encoded = self.encoding.forward(positions, self.table, n, out=self._encoded[:nb])
+            self._limit = None
         else:
             encoded = self.encoding.gather(self._density_encoded, *kept, n,
                                            out=self._encoded[:nb])
-        self._geo = self.density_net.forward(encoded, n)
-        sh = self.directions.forward(directions, n, out=self._sh[:nb])
-        self._raw_colour = self.colour_net.forward(self._geo, n, extra=sh)
+            self._limit = kept[1]
+        limit = self._limit
+        self._geo = self.density_net.forward(encoded, n, limit=limit)
+        sh = self.directions.forward(directions, n, out=self._sh[:nb], limit=limit)
+        self._raw_colour = self.colour_net.forward(self._geo, n, extra=sh, limit=limit)
         return self.head.forward(self._geo, n, self._sigma[:n], self._rgb[:n],
-                                 raw_colour=self._raw_colour)
+                                 raw_colour=self._raw_colour, limit=limit)
 
     def density(self, positions, n: int):
         """Density alone of n samples: the hash encoding, the density network
@@ -165,12 +173,13 @@ class NGPField:
     def backward(self, dsigma, drgb, n: int):
         """Parameter gradients from dsigma real [n] and drgb real [n, 3] of the
         last forward."""
+        limit = self._limit
         d_raw_colour = self.head.backward_colour(self._raw_colour, drgb,
-                                                 self._d_raw_colour[:n_blocks(n)])
+                                                 self._d_raw_colour[:n_blocks(n)], limit=limit)
         d_geo = self.colour_net.backward(d_raw_colour, n, need_dx=True)
-        self.head.backward_density(self._geo, dsigma, d_geo, accumulate=True)
+        self.head.backward_density(self._geo, dsigma, d_geo, accumulate=True, limit=limit)
         d_encoded = self.density_net.backward(d_geo, n, need_dx=True)
-        self.encoding.backward(self._positions, d_encoded, n, out=self.table_grad)
+        self.encoding.backward(self._positions, d_encoded, n, out=self.table_grad, limit=limit)
 
     def parameters(self):
         return ([(self.table, self.table_grad)] + self.density_net.parameters()

@@ -114,6 +114,7 @@ class Renderer:
         self._slots = [None, None]  # the BatchBuffers of each march slot
         self._slots_per_ray = float(n_samples)  # sample slots per ray of the next march
         self._points = None  # the field's inputs (see _network_buffers)
+        self._kept = None  # the kept count of the last forward's batch, if it was cut
 
     def set_held_out_transform(self, transforms):
         """Render with the mean of the colour transforms of the training
@@ -249,7 +250,7 @@ class Renderer:
         # a cut batch's samples are some of those its density pass evaluated
         kept = None if batch.samples is None else (samples.sources, samples.total)
         sigma, rgb = self.field.forward(positions, sample_directions, n, kept=kept)
-        self.n_evaluated = n
+        self.n_evaluated, self._kept = n, batch.kept
         self.samples_rendered += n
         self._rendered = s
         self._saved = (sigma, rgb, samples.t_starts, samples.t_ends, samples.packed_info,
@@ -271,8 +272,12 @@ class Renderer:
 
     def stage_outputs(self) -> list:
         """(name, buffer) of what the last forward made, in the order it made
-        them: sample positions, field density and colour, rendered colour."""
+        them: sample positions, field density and colour, rendered colour
+        (of a cut batch, its kept samples: the network pass left the padding
+        slots after them untouched; waits for their count)."""
         n = self.n_evaluated
+        if self._kept is not None:
+            n = min(n, int(self._kept.result()[0]))
         sigma, rgb = self._saved[:2]
         return [("sample positions (sampling)", self._points[0][:n_blocks(n)]),
                 ("field density sigma", sigma), ("field colour rgb", rgb),

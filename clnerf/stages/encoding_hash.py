@@ -247,10 +247,11 @@ class HashEncoding(Stage):
                        sources, count, y_from, y)
         return y
 
-    def backward(self, x, dy, n_samples: int, out=None):
+    def backward(self, x, dy, n_samples: int, out=None, limit=None):
         """d loss / d table from dy; rows no sample touches get 0.
 
-        x: real [NB, 3, 16]; dy: real [NB, L F, 16].
+        x: real [NB, 3, 16]; dy: real [NB, L F, 16]; limit: int32 [1] device
+        bound on n_samples, or None (:meth:`Stage.bound`).
         Returns grad_table: real [rows, F] (``out`` is overwritten).
         """
         blocks = n_blocks(n_samples)
@@ -265,5 +266,5 @@ class HashEncoding(Stage):
         else:
             items, per_item, local = 1, max(blocks, 1), SERIAL_LOCAL
         self.rt.launch(self._backward_kernel, (items, self.config.n_levels), local,
-                       np.int32(n_samples), np.int32(per_item), x, dy, grad)
+                       np.int32(n_samples), np.int32(per_item), self.bound(limit), x, dy, grad)
         return grad

@@ -38,10 +38,11 @@ class SphericalHarmonicsEncoding(Stage):
         super().__init__(rt, dtype, source)
         self._forward_kernel = self.kernel("sh_encode_forward")
 
-    def forward(self, d, n_samples: int, out=None):
+    def forward(self, d, n_samples: int, out=None, limit=None):
         """SH values of the first n_samples directions; padded samples give 0.
 
-        d: real [NB, 3, 16] unit directions. Returns y: real [NB, 16, 16].
+        d: real [NB, 3, 16] unit directions; limit: int32 [1] device bound on
+        n_samples, or None (:meth:`Stage.bound`). Returns y: real [NB, 16, 16].
         """
         self.check_dtype(d=d)
         blocks = n_blocks(n_samples)
@@ -50,5 +51,6 @@ class SphericalHarmonicsEncoding(Stage):
                              f"got {list(d.shape)}")
         # y: real [NB, 16, 16]
         y = output(self.rt, out, (blocks, N_OUTPUTS, BLOCK), self.dtype, "y")
-        self.rt.launch(self._forward_kernel, blocks, LOCAL_SIZE, np.int32(n_samples), d, y)
+        self.rt.launch(self._forward_kernel, blocks, LOCAL_SIZE, np.int32(n_samples),
+                       self.bound(limit), d, y)
         return y

@@ -72,7 +72,7 @@ class FieldHead(Stage):
         4-feature raw output, or features 0..2 of a separate [NB, 3, 16]."""
         return (raw, 1) if raw_colour is None else (raw_colour, 0)
 
-    def forward(self, raw, n_samples: int, sigma=None, rgb=None, raw_colour=None):
+    def forward(self, raw, n_samples: int, sigma=None, rgb=None, raw_colour=None, limit=None):
         """Enqueue the activations of the first ``n_samples`` samples.
 
         Args:
@@ -82,6 +82,7 @@ class FieldHead(Stage):
             n_samples: S, the number of real (not padding) samples.
             sigma, rgb: optional output buffers real [S] and real [S, 3].
             raw_colour: optional real [NB, 3, 16], the raw colour.
+            limit: int32 [1] device bound on S, or None (:meth:`Stage.bound`).
 
         Returns:
             ``(sigma real [S], rgb real [S, 3])``.
@@ -93,9 +94,10 @@ class FieldHead(Stage):
         sigma = output(self.rt, sigma, (n_samples,), self.dtype, "sigma")
         rgb = output(self.rt, rgb, (n_samples, 3), self.dtype, "rgb")
         # raw: real [NB, Fd, 16], colour: real [NB, Fc, 16] -> sigma: real [S],
-        # rgb: real [S, 3]; one work-item per block
-        self.rt.launch(self._forward, raw.shape[0], LOCAL_SIZE, n_samples, raw, raw.shape[1],
-                       colour, colour.shape[1], offset, self.density_bias, sigma, rgb)
+        # rgb: real [S, 3]; limit: int32 [1]; one work-item per block
+        self.rt.launch(self._forward, raw.shape[0], LOCAL_SIZE, n_samples, self.bound(limit),
+                       raw, raw.shape[1], colour, colour.shape[1], offset, self.density_bias,
+                       sigma, rgb)
         return sigma, rgb
 
     def forward_density(self, raw, n_samples: int, sigma=None):
@@ -137,29 +139,32 @@ class FieldHead(Stage):
         self.backward_colour(raw, drgb, draw)
         return self.backward_density(raw, dsigma, draw)
 
-    def backward_density(self, raw, dsigma, d_raw, accumulate: bool = False):
+    def backward_density(self, raw, dsigma, d_raw, accumulate: bool = False, limit=None):
         """d_raw[:, 0] = dsigma * density'(raw[:, 0]) (added to it when
         ``accumulate``); the other features of d_raw are left as they are.
 
-        raw, d_raw: real [NB, F, 16]; dsigma: real [S]. Returns d_raw.
+        raw, d_raw: real [NB, F, 16]; dsigma: real [S]; limit: int32 [1]
+        device bound on S, or None (:meth:`Stage.bound`). Returns d_raw.
         """
         n_samples = dsigma.shape[0]
         self.check_dtype(dsigma=dsigma, d_raw=d_raw)
         self._check_raw(raw, n_samples)
         if d_raw.shape != raw.shape:
             raise ValueError(f"d_raw must be {list(raw.shape)} like raw, got {list(d_raw.shape)}")
-        # raw, d_raw: real [NB, F, 16]; dsigma: real [S]
+        # raw, d_raw: real [NB, F, 16]; dsigma: real [S]; limit: int32 [1]
         self.rt.launch(self._density_backward, raw.shape[0], LOCAL_SIZE, n_samples,
-                       raw.shape[0], raw, raw.shape[1], self.density_bias, dsigma,
-                       int(accumulate), d_raw)
+                       self.bound(limit), raw.shape[0], raw, raw.shape[1], self.density_bias,
+                       dsigma, int(accumulate), d_raw)
         return d_raw
 
-    def backward_colour(self, colour, drgb, d_colour):
+    def backward_colour(self, colour, drgb, d_colour, limit=None):
         """d_colour = drgb * sigmoid'(colour) on the colour features of
         ``colour``: features 1..3 of a 4-feature raw output, or all of a
         3-feature raw colour. Other features of d_colour are left as they are.
 
-        colour, d_colour: real [NB, 4 or 3, 16]; drgb: real [S, 3]. Returns d_colour.
+        colour, d_colour: real [NB, 4 or 3, 16]; drgb: real [S, 3]; limit:
+        int32 [1] device bound on S, or None (:meth:`Stage.bound`). Returns
+        d_colour.
         """
         n_samples = drgb.shape[0]
         self.check_dtype(colour=colour, drgb=drgb, d_colour=d_colour)
@@ -172,9 +177,10 @@ class FieldHead(Stage):
                              f"for {n_samples} samples, got {list(colour.shape)} and "
                              f"{list(d_colour.shape)}")
         offset = colour.shape[1] - 3
-        # colour, d_colour: real [NB, Fc, 16]; drgb: real [S, 3]
+        # colour, d_colour: real [NB, Fc, 16]; drgb: real [S, 3]; limit: int32 [1]
         self.rt.launch(self._colour_backward, colour.shape[0], LOCAL_SIZE, n_samples,
-                       colour.shape[0], colour, colour.shape[1], offset, drgb, d_colour)
+                       self.bound(limit), colour.shape[0], colour, colour.shape[1], offset,
+                       drgb, d_colour)
         return d_colour
 
     def _check_raw(self, raw, n_samples: int, features: int | None = None):

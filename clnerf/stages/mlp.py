@@ -186,7 +186,7 @@ class DenseLayer(Stage):
         self._check("weight", weight, self.weight_shape)
 
     # -- forward ------------------------------------------------------------
-    def forward(self, x, weight, bias, n: int, x_skip=None, out=None):
+    def forward(self, x, weight, bias, n: int, x_skip=None, out=None, limit=None):
         """``y = act(x W1^T + x_skip W2^T + b)`` for n samples.
 
         Args:
@@ -195,6 +195,7 @@ class DenseLayer(Stage):
             weight: real [n_out, n_in + n_skip]; bias: real [n_out].
             n: true sample count (NB = ceil(n / 16)).
             out: optional preallocated y.
+            limit: int32 [1] device bound on n, or None (:meth:`Stage.bound`).
 
         Returns:
             y: real [NB, n_out, 16] blocked, padded lanes zero.
@@ -210,20 +211,20 @@ class DenseLayer(Stage):
                        x, self.n_in, x if x_skip is None else x_skip, self.n_skip,
                        # weight: real [n_out][n_in + n_skip]; bias: real [n_out]
                        weight, bias,
-                       # y: real16 [NB][n_out]
-                       y, self.n_out, n)
+                       # y: real16 [NB][n_out]; limit: int32 [1]
+                       y, self.n_out, n, self.bound(limit))
         return y
 
     # -- backward -----------------------------------------------------------
     def backward(self, dy, y, x, weight, n: int, x_skip=None, need_dx: bool = True,
                  need_dx_skip: bool = True, accumulate_dx: bool = False,
-                 out: DenseGrads | None = None) -> DenseGrads:
+                 out: DenseGrads | None = None, limit=None) -> DenseGrads:
         """Gradients through :meth:`forward` from ``dy = dL/dy``.
 
         Args:
             dy: real [NB, n_out, 16] blocked, padded lanes zero.
             y: real [NB, n_out, 16], the forward's output (act' is taken from it).
-            x, x_skip, weight, n: the forward's inputs.
+            x, x_skip, weight, n, limit: the forward's inputs.
             need_dx, need_dx_skip: compute dx / dx_skip; nothing is computed
                 for an input gradient that is not needed.
             accumulate_dx: add dx and dx_skip into the buffers given in ``out``
@@ -261,8 +262,8 @@ class DenseLayer(Stage):
                            dy, y, self.n_out,
                            # x: real16 [NB][n_in]; x_skip: real16 [NB][n_skip]
                            x, self.n_in, x if x_skip is None else x_skip, self.n_skip,
-                           # weight: real [n_out][n_in + n_skip]
-                           weight, n, chunk_blocks,
+                           # weight: real [n_out][n_in + n_skip]; limit: int32 [1]
+                           weight, n, self.bound(limit), chunk_blocks,
                            # dx: real16 [NB][n_in]; dx_skip: real16 [NB][n_skip]
                            partial_w if dx is None else dx, int(need_dx),
                            partial_w if dx_skip is None else dx_skip, int(need_dx_skip),
@@ -428,6 +429,7 @@ class MLP:
         self.bias_grads = [self.rt.empty(b.shape, self.dtype) for b in self.biases]
         self._capacity = 0  # sample blocks the activation buffers hold
         self._x = self._extra = None  # the inputs of the last forward
+        self._limit = None  # and its bound
         if fused is None:
             fused = config.fusable() and FusedMLPKernels.fits(self.rt, self.dtype, config)
         self.fused = FusedMLPKernels(self.rt, self.dtype, config, source) if fused else None
@@ -466,7 +468,7 @@ class MLP:
         self._input_grad = self.rt.empty((nb, self.config.n_in, BLOCK), self.dtype)
         self._capacity = nb
 
-    def forward(self, x, n: int, extra=None):
+    def forward(self, x, n: int, extra=None, limit=None):
         """Network output for n samples.
 
         Args:
@@ -475,6 +477,8 @@ class MLP:
             extra: real [NB, n_extra, 16] blocked, read by the first layer
                 beside x (only when config.n_extra > 0; e.g. a direction
                 encoding). It gets no gradient and must also stay unchanged.
+            limit: int32 [1] device bound on n, or None (:meth:`Stage.bound`);
+                :meth:`backward` keeps it.
         Returns:
             real [NB, n_out, 16] blocked, owned by the MLP (overwritten by the
             next forward).
@@ -484,13 +488,14 @@ class MLP:
         if (extra is None) != (self.config.n_extra == 0):
             raise ValueError(f"MLP: config.n_extra is {self.config.n_extra}, so the extra "
                              f"input must be {'given' if self.config.n_extra else 'None'}")
-        self._x, self._extra = x, extra
+        self._x, self._extra, self._limit = x, extra, limit
         if self.fused:
             return self._fused_forward(x, extra, n)
         h = x
         for index, (layer, w, b, y) in enumerate(zip(self.layers, self.weights, self.biases,
                                                      self._outputs)):
-            h = layer.forward(h, w, b, n, x_skip=self._skip_input(index), out=y[:nb])
+            h = layer.forward(h, w, b, n, x_skip=self._skip_input(index), out=y[:nb],
+                              limit=limit)
         return h
 
     def _padded(self, buffers):
@@ -507,8 +512,8 @@ class MLP:
                        x, x if extra is None else extra,
                        # w_l: real [n_out_l][n_in_l]; b_l: real [n_out_l], layers 0..3
                        *params,
-                       # y_l: real16 [NB][n_out_l], layers 0..3
-                       *self._padded(self._outputs), n)
+                       # y_l: real16 [NB][n_out_l], layers 0..3; limit: int32 [1]
+                       *self._padded(self._outputs), n, self.fused.bound(self._limit))
         return self._outputs[-1][:nb]
 
     def _skip_input(self, index: int):
@@ -520,7 +525,8 @@ class MLP:
 
     def backward(self, dy, n: int, need_dx: bool = False):
         """Parameter gradients (into :attr:`weight_grads` and :attr:`bias_grads`)
-        from ``dy = dL/d(output)`` of the last forward, over the same n samples.
+        from ``dy = dL/d(output)`` of the last forward, over the same n samples
+        (and within its bound).
 
         Args:
             dy: real [NB, n_out, 16] blocked, padded lanes zero.
@@ -546,7 +552,8 @@ class MLP:
                 # the first layer adds its dx to the skip layer's dx_skip
                 accumulate_dx=first and need_dx and self.config.skip is not None,
                 out=DenseGrads(input_grad if first else self._hidden_grads[index % 2][:nb],
-                               self.weight_grads[index], self.bias_grads[index], input_grad))
+                               self.weight_grads[index], self.bias_grads[index], input_grad),
+                limit=self._limit)
             grad = g.dx
         return input_grad
 
@@ -570,7 +577,8 @@ class MLP:
                            *self._padded(self._outputs),
                            # dx: real16 [NB][n_in]
                            dy if input_grad is None else input_grad, int(input_grad is not None),
-                           n, chunk_blocks,
+                           # limit: int32 [1]
+                           n, self.fused.bound(self._limit), chunk_blocks,
                            # pw_l: real [chunks][stride], pb_l: real [chunks][stride], layers 0..3
                            *partial_args)
         for (partial_w, partial_b), dw, db in zip(partials, self.weight_grads, self.bias_grads):

@@ -44,6 +44,18 @@ class Stage:
             source = read_kernel_source(self.kernel_file, self.source)
         return self.rt.kernel(self.kernel_file, name, self.real, self.defines, source)
 
+    def bound(self, limit):
+        """The device bound a bounded kernel takes (int32 [1]; None: none).
+        A bound is a device count below the launch's n, e.g. a cut batch's
+        kept samples: such a kernel computes what it would with n =
+        min(n, limit[0]) and leaves the samples past that untouched."""
+        if limit is None:
+            return self.rt.no_limit
+        if limit.dtype != np.int32 or limit.size != 1:
+            raise ValueError(f"{type(self).__name__}: limit must be int32 [1], got "
+                             f"{limit.dtype} {list(limit.shape)}")
+        return limit
+
     def check_dtype(self, **arrays):
         """Raise TypeError unless every named array has this stage's dtype."""
         for name, arr in arrays.items():
