@@ -138,8 +138,10 @@ def _cuts(entry: dict) -> str:
 
 
 def _padding(entry: dict) -> str:
-    """The slots the network ran over beyond its samples (a cut's room; bench
-    JSON of revisions before slots_per_step: not known)."""
+    """The slots a cut step's network launches are sized for beyond its
+    samples (its room; the kernels stop at the samples: kernels/common.h,
+    "Bounded kernels"; bench JSON of revisions before slots_per_step: not
+    known)."""
     slots = entry.get("slots_per_step")
     if not slots or slots <= entry["samples_per_step"]:
         return ""

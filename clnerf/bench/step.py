@@ -110,7 +110,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
         rt.finish()
     wall = time.perf_counter() - start
     samples = (trainer.samples_seen - samples_before) / plan.steps
-    slots = (trainer.network_slots - slots_before) / plan.steps  # what the kernels ran over
+    slots = (trainer.network_slots - slots_before) / plan.steps  # the launches' sizes
     marched = (trainer.samples_marched - marched_before) / plan.steps  # by cut density passes
     cut_steps = trainer.cuts - cuts_before
     seconds: dict[str, float] = defaultdict(float)
@@ -133,7 +133,9 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
                                                                  key=lambda kv: -kv[1])}}
         if stage in work:
             metric, per_sample, per_marched = work[stage]
-            rate = (per_sample * slots + per_marched * marched) / seconds[stage] * 1e-9
+            # a cut step's network pass runs over its samples, not the padding
+            # slots after them (kernels/common.h, "Bounded kernels")
+            rate = (per_sample * samples + per_marched * marched) / seconds[stage] * 1e-9
             entry.update(metric=metric, rate=rate,
                          fraction_of_ceiling=rate / ceiling[metric] if ceiling[metric] else None)
         stages.append(entry)
