@@ -118,3 +118,9 @@ def test_samples_seen_counts_samples_not_padding(rt, monkeypatch, cut):
     assert trainer.cuts == (20 if cut else 1)
     counted = sum(map(min, samples, slots))
     assert trainer.samples_seen == counted < sum(slots), (samples, slots)
+    # what diagnose reads of the last step: a cut one's samples, not the padding
+    # after them (uncut, the network ran over its slots)
+    outputs = dict(trainer.renderer.stage_outputs())
+    assert outputs["field colour rgb"].shape[0] == (min(samples[-1], slots[-1]) if cut
+                                                    else slots[-1])
+    assert np.isfinite(outputs["field colour rgb"].get()).all()

@@ -280,7 +280,7 @@ class Renderer:
             n = min(n, int(self._kept.result()[0]))
         sigma, rgb = self._saved[:2]
         return [("sample positions (sampling)", self._points[0][:n_blocks(n)]),
-                ("field density sigma", sigma), ("field colour rgb", rgb),
+                ("field density sigma", sigma[:n]), ("field colour rgb", rgb[:n]),
                 ("rendered colour (compositing)", self._rendered.outputs[0])]
 
     def backward(self, dcolor):

@@ -147,7 +147,7 @@ class Trainer:
         self.step_count = 0
         self._samples_counted = 0  # network samples of the steps counted (samples_seen)
         self._uncounted = []  # (kept PendingRead, slots) of cut steps not counted yet
-        self.network_slots = 0  # slots the network ran over: samples_seen and the padding
+        self.network_slots = 0  # slots the network passes were launched for (with padding)
         self.samples_marched = 0  # marched samples of all cut steps (the density pass)
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
         self.kept_share = 1.0  # of the marched samples, by the last cut (1: none yet)
@@ -241,7 +241,8 @@ class Trainer:
     def samples_seen(self) -> int:
         """Network samples trained so far (forward, backward and Adam): every
         marched sample of an uncut step, the kept ones of a cut step, not the
-        padding slots its network pass also runs over (CUT_ROOM). A cut's
+        padding slots its network launches are sized for (CUT_ROOM; the
+        kernels stop at the kept ones, kernels/common.h). A cut's
         kept count is a device count: it is added once its copy to the host
         has arrived, never waited for, so until the queue reaches the last
         cut this lags by that step's samples (:meth:`last_loss` waits for the
@@ -260,6 +261,7 @@ class Trainer:
         self._count_arrived()
 
     def _count_arrived(self):
+        """Add the kept counts that have reached the host (in step order)."""
         while self._uncounted:
             kept = self._uncounted[0][0].arrived()
             if kept is None:
