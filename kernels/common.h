@@ -49,12 +49,12 @@ typedef CLNERF_CAT(REAL, 16) real16;
  * two threads), so an empty tail dealt last left one thread with most of
  * the work (the fused mlp_backward at half its 35k samples' bound: 2.19 ms,
  * as long as unbounded; tail first 1.12 ms). */
-inline size_t tail_first_group_id(uint dim)
+inline __attribute__((always_inline)) size_t tail_first_group_id(uint dim)
 {
     return get_num_groups(dim) - 1 - get_group_id(dim);
 }
 
-inline size_t tail_first_global_id(uint dim)
+inline __attribute__((always_inline)) size_t tail_first_global_id(uint dim)
 {
     return tail_first_group_id(dim) * get_local_size(dim) + get_local_id(dim);
 }
