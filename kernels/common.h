@@ -45,9 +45,9 @@ typedef CLNERF_CAT(REAL, 16) real16;
  * kept samples, clnerf.models.renderer), and the work-items past the bound
  * return. clnerf.stages.stage.Stage.bound passes 2^31 - 1 for no bound.
  * They take their work-groups tail first (below): PoCL's CPU driver deals a
- * launch's work-groups to its threads in chunks, the largest first (64 on
- * two threads), so an empty tail dealt last left one thread with most of
- * the work (the fused mlp_backward at half its 35k samples' bound: 2.19 ms,
+ * launch's work-groups to its threads in chunks, the largest first (about
+ * half of them, at most 64, on two threads), so an empty tail dealt last
+ * left one thread with most of the work (the fused mlp_backward at half its 35k samples' bound: 2.19 ms,
  * as long as unbounded; tail first 1.12 ms). */
 inline __attribute__((always_inline)) size_t tail_first_group_id(uint dim)
 {
