@@ -22,8 +22,9 @@
  *   STAGE_VECTORS             real16s of local memory staging one backward chunk
  * ACTIVATION selects act (ACT_NONE, ACT_RELU or ACT_SIGMOID).
  *
- * Every kernel is bounded by limit (common.h, "Bounded kernels"); the
- * backward's chunks past the bound write zero partial sums.
+ * The forward and backward kernels are bounded by limit (common.h, "Bounded
+ * kernels"); the backward's chunks past the bound write zero partial sums,
+ * which dense_sum_partials adds like any other.
  *
  * Fused MLP (built with N_LAYERS defined instead of ACTIVATION). A whole
  * network of at most MAX_LAYERS layers of small width runs as one forward and
