@@ -129,13 +129,15 @@ INLINE real16 gather16(__global const real* table, uint16 e)
 }
 #endif
 
-/* Global range (NB, L): work-item (block, level). Padding lanes give 0. */
-__kernel void hash_encode_forward(const int n_samples,
+/* Global range (NB, L): work-item (block, level). Padding lanes give 0.
+ * Bounded by limit (int32 [1]; common.h, "Bounded kernels"). */
+__kernel void hash_encode_forward(int n_samples, __global const int* restrict limit,
                                   __global const real16* restrict x,
                                   __global const real* restrict table,
                                   __global real16* restrict y)
 {
-    const int block = get_global_id(0), level = get_global_id(1);
+    n_samples = min(n_samples, limit[0]);
+    const int block = tail_first_global_id(0), level = get_global_id(1);
     if (block * BLOCK >= n_samples)
         return;
     cell_corners corners;

@@ -101,17 +101,19 @@ __kernel void field_head_forward(int n_samples, __global const int *limit,
     }
 }
 
-/* Density alone (occupancy updates, density lattices): sigma of samples
- * 16 b .. 16 b + count - 1, one work-item per block b.
+/* Density alone (occupancy updates, density lattices, a cut's rounds):
+ * sigma of samples 16 b .. 16 b + count - 1, one work-item per block b,
+ * bounded by limit (common.h, "Bounded kernels").
  * raw_density: real [NB, Fd, 16] blocked, raw density at feature 0;
- * sigma: real [S] */
-__kernel void field_head_density_forward(const int n_samples,
+ * sigma: real [S]; limit: int32 [1] */
+__kernel void field_head_density_forward(int n_samples, __global const int *limit,
                                          __global const real *raw_density,
                                          const int density_features,
                                          const real density_bias,
                                          __global real *sigma)
 {
-    const int b = get_global_id(0);
+    n_samples = min(n_samples, limit[0]);
+    const int b = tail_first_global_id(0);
     const int first = b * BLOCK;
     if (first >= n_samples)
         return;

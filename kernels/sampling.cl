@@ -12,7 +12,7 @@
  *                            by its block start;
  *   stratified_samples       the intervals [t_start, t_end] and ray indices;
  *   sample_points            positions and directions in the blocked layout;
- *   cut_counts, cut_samples  a marched batch cut behind its opaque fronts
+ *   cut_round, cut_samples   a marched batch cut behind its opaque fronts
  *                            (training; see the section at the end).
  * The scan kernels run with local size SCAN_GROUP (a build define).
  */
@@ -193,6 +193,16 @@ inline real3 field_coordinates(real3 x, real3 centre, real3 scale)
 #endif
 }
 
+/* The field coordinates of the midpoint of [t_start, t_end] on the ray
+ * o + t d (the contracted march, sample_points and a cut's rounds give a
+ * sample the same bits). */
+inline real3 midpoint_position(real3 o, real3 d, real t_start, real t_end, real3 centre,
+                               real3 scale)
+{
+    const real t_mid = (t_start + t_end) * (real)0.5;
+    return field_coordinates(o + d * t_mid, centre, scale);
+}
+
 /* Sample positions at interval midpoints in field coordinates (above):
  *   x_s = field_coordinates(o_r + d_r (t_start_s + t_end_s) / 2),
  * (centre = 0, scale = 1 for world coordinates) and directions d_s = d_r,
@@ -215,9 +225,8 @@ __kernel void sample_points(const int n_padded, __global const int* total,
     real3 x = 0, d = 0;
     if (s < total[0]) {
         const int ray = ray_indices[s];
-        const real t = (t_starts[s] + t_ends[s]) * (real)0.5;
         d = vload3(ray, directions);
-        x = field_coordinates(vload3(ray, origins) + d * t, centre, scale);
+        x = midpoint_position(vload3(ray, origins), d, t_starts[s], t_ends[s], centre, scale);
     }
     positions[BLOCKED_INDEX(s, 0, 3)] = x.x;
     positions[BLOCKED_INDEX(s, 1, 3)] = x.y;
@@ -352,8 +361,7 @@ inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kep
         const real t_end = t_start + contracted_step(y, m);
         if (!(t_end <= t_far))
             break;
-        const real t_mid = (t_start + t_end) * (real)0.5;
-        const real3 f = field_coordinates(ray->o + ray->d * t_mid, m->centre, m->scale);
+        const real3 f = midpoint_position(ray->o, ray->d, t_start, t_end, m->centre, m->scale);
         const real3 q = clamp(floor((f + (real)1) * half_cells), (real)0,
                               (real)(m->resolution - 1));
         if (occupancy_bit(cells, occupancy_cell_index(convert_int3(q), m->resolution)))
@@ -485,46 +493,111 @@ __kernel void march_samples(MARCH_ARGS, const int capacity, __global int* packed
  * exp(-tau_cut) the network's forward and backward on it buy nothing the
  * colour can show (instant-NGP leaves such samples out of training the
  * same way). T falls monotonically along a ray, so a ray keeps a prefix:
- *   cut_counts    kept_r = the number of samples with tau_s < tau_cut;
- *   (scan)        starts of the kept samples, their total K;
- *   cut_samples   the kept samples copied, packed, capped at C slots like
- *                 march_samples (a ray that would pass slot C keeps those
- *                 below it, later rays none; total[0] = min(K, C)).
+ * sample s is kept while the optical depth summed before it, sample by
+ * sample, is below tau_cut (the sample that crosses it is kept).
+ *
+ * The densities come in rounds, so that the samples behind a ray's front
+ * are mostly never evaluated: round j < n_rounds evaluates the next
+ * round_samples samples of each ray still open, round n_rounds all those
+ * left of the rays still open (rounds of 16 at 800x800 lego evaluate 0.57
+ * of the marched samples, the kept ones 0.47; one round over all of them, 1).
+ *   cut_round (j)   sums the densities of round j - 1 into each open ray's
+ *                   depth, closes the rays that crossed tau_cut or ran out
+ *                   of samples (their kept count into cut_info), claims
+ *                   round j's samples of the others and writes their
+ *                   positions (the host then evaluates the density of
+ *                   round j's positions, a bounded launch: the round's size
+ *                   is a device count, round_total);
+ *   cut_round (n_rounds + 1, round_samples 0) closes every ray;
+ *   (scan)          starts of the kept samples, their total K;
+ *   cut_samples     the kept samples copied, packed, capped at C slots like
+ *                   march_samples (a ray that would pass slot C keeps those
+ *                   below it, later rays none; total[0] = min(K, C)).
+ * A round's samples take their slots by an atomic add, in no fixed order;
+ * a sample's density does not depend on its slot, so the cut (and all that
+ * follows it) is the same in every order and for any number of rounds.
  * A NaN or infinite density ends its ray's kept prefix after that sample. */
 
-/* The count column of cut_info: each ray's samples in front of tau_cut.
+/* Round `round` of a cut (above), one work-item per ray.
  * packed_info: int32 [R, 2] (start, count) of the marched samples; t_starts,
- * t_ends, sigma: real [>= S]; cut_info: int32 [R, 2], count written. */
-__kernel void cut_counts(const int n_rays, const real tau_cut,
-                         __global const int* packed_info,
-                         __global const real* t_starts, __global const real* t_ends,
-                         __global const real* sigma, __global int* cut_info)
+ * t_ends: real [>= S]; origins, directions: real [R, 3]; centre, scale: the
+ * field coordinates (sample_points); sigma: real [>= the last round's
+ * total], its densities (unread in round 0); ray_state: int32 [R, 2]
+ * (consumed, claimed): the samples summed into ray_tau (real [R]) and those
+ * given to rounds so far; round_starts: int32 [n_rounds + 1, R], ray r's
+ * first slot in each round; round_total: int32 [1], 0 before the round,
+ * its samples after; next_total: int32 [1], set to 0 (the next round's);
+ * cut_info: int32 [R, 2], count column: the kept count once a ray is
+ * closed, -1 while open; positions: real [NB, 3, 16], round's samples. */
+__kernel void cut_round(const int n_rays, const int round, const int round_samples,
+                        const real tau_cut, __global const int* packed_info,
+                        __global const real* t_starts, __global const real* t_ends,
+                        __global const real* origins, __global const real* directions,
+                        const real3 centre, const real3 scale, __global const real* sigma,
+                        __global int* ray_state, __global real* ray_tau,
+                        __global int* round_starts, __global int* round_total,
+                        __global int* next_total, __global int* cut_info,
+                        __global real* positions)
 {
     const int ray = get_global_id(0);
     if (ray >= n_rays)
         return;
+    if (ray == 0)
+        next_total[0] = 0;
     const int2 packed = vload2(ray, packed_info);
+    int consumed = 0, claimed = 0;
     real tau = 0;
-    int kept = 0;
-    while (kept < packed.s1 && tau < tau_cut) {
-        const int s = packed.s0 + kept;
-        tau += sigma[s] * (t_ends[s] - t_starts[s]);
-        ++kept;
+    if (round > 0) {
+        if (cut_info[2 * ray + 1] >= 0)
+            return;  /* closed in an earlier round */
+        consumed = ray_state[2 * ray];
+        claimed = ray_state[2 * ray + 1];
+        tau = ray_tau[ray];
+        const int slot = round_starts[(round - 1) * n_rays + ray] - consumed;
+        while (consumed < claimed && tau < tau_cut) {
+            const int s = packed.s0 + consumed;
+            tau += sigma[slot + consumed] * (t_ends[s] - t_starts[s]);
+            ++consumed;
+        }
     }
-    cut_info[2 * ray + 1] = kept;
+    if (!(tau < tau_cut) || consumed == packed.s1 || round_samples == 0) {
+        cut_info[2 * ray + 1] = consumed;
+        return;
+    }
+    const int n = min(round_samples, packed.s1 - claimed);
+    const int first = atomic_add(round_total, n);
+    round_starts[round * n_rays + ray] = first;
+    const real3 o = vload3(ray, origins), d = vload3(ray, directions);
+    for (int i = 0; i < n; ++i) {
+        const int s = packed.s0 + claimed + i;
+        const real3 x = midpoint_position(o, d, t_starts[s], t_ends[s], centre, scale);
+        positions[BLOCKED_INDEX(first + i, 0, 3)] = x.x;
+        positions[BLOCKED_INDEX(first + i, 1, 3)] = x.y;
+        positions[BLOCKED_INDEX(first + i, 2, 3)] = x.z;
+    }
+    ray_state[2 * ray] = consumed;
+    ray_state[2 * ray + 1] = claimed + n;
+    ray_tau[ray] = tau;
+    cut_info[2 * ray + 1] = -1;
 }
 
 /* The kept samples of each ray at their packed slots, capped at capacity.
  * packed_info, t_starts, t_ends, ray_indices: the marched samples (int32
  * [R, 2], real [>= S], real [>= S], int32 [>= S]); kept_total: int32 [1],
  * K from the scan; cut_info: int32 [R, 2] (start, count) after the scan,
- * counts rewritten where capped; cut_t_starts, cut_t_ends: real [C];
- * cut_ray_indices: int32 [C]; cut_sources: int32 [C], the marched slot of
- * each kept sample; cut_total: int32 [1] = min(K, C). */
-__kernel void cut_samples(const int n_rays, const int capacity,
+ * counts rewritten where capped; round_starts: int32 [n_rounds + 1, R] of
+ * cut_round, rounds `region` slots apart in the density pass's outputs;
+ * cut_t_starts, cut_t_ends: real [C]; cut_ray_indices: int32 [C];
+ * cut_sources: int32 [C], each kept sample's slot in the density pass's
+ * outputs (sample k of a ray is in round j = min(k / round_samples,
+ * n_rounds), at slot j region + round_starts[j, ray] + k - j round_samples);
+ * cut_total: int32 [1] = min(K, C). */
+__kernel void cut_samples(const int n_rays, const int capacity, const int n_rounds,
+                          const int round_samples, const int region,
                           __global const int* packed_info,
                           __global const real* t_starts, __global const real* t_ends,
                           __global const int* ray_indices, __global const int* kept_total,
+                          __global const int* round_starts,
                           __global int* cut_info, __global real* cut_t_starts,
                           __global real* cut_t_ends, __global int* cut_ray_indices,
                           __global int* cut_sources, __global int* cut_total)
@@ -537,9 +610,11 @@ __kernel void cut_samples(const int n_rays, const int capacity,
     const int room = room_below(ray, capacity, cut_info);
     const int first = packed_info[2 * ray], start = cut_info[2 * ray];
     for (int k = 0; k < room; ++k) {
+        const int j = min(k / round_samples, n_rounds);
         cut_t_starts[start + k] = t_starts[first + k];
         cut_t_ends[start + k] = t_ends[first + k];
         cut_ray_indices[start + k] = ray_indices[first + k];
-        cut_sources[start + k] = first + k;
+        cut_sources[start + k] = j * region + round_starts[j * n_rays + ray] + k
+                                 - j * round_samples;
     }
 }

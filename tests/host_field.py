@@ -16,7 +16,14 @@ class HostField:
         self.view_dependent = view_dependent
         self.evaluated = 0  # samples evaluated in all
 
-    def density(self, positions, n):
+    def density(self, positions, n, limit=None, first=0):
+        """sigma of the first n samples, or min(n, limit[0]) of them (the
+        rest 0); ``first`` (where a device field keeps features) is unused."""
+        if limit is not None:
+            n_real = min(n, int(limit.get()[0]))
+            sigma = np.zeros(n, self.dtype)
+            sigma[:n_real] = self.density(positions, n_real).get()
+            return self.rt.to_device(sigma)
         x = from_blocked(positions.get(), n).astype(np.float64)
         self.evaluated += n
         return self.rt.to_device(self.sigma(x).astype(self.dtype))

@@ -398,6 +398,8 @@ def test_step_line_names_the_cut_steps():
     assert "cut" not in step_markdown({**entry, "cut_steps": 0, "marched_per_step": 0.0})[2]
     padded = step_markdown({**entry, "slots_per_step": 67200.0})[2]
     assert "60000 network samples in 67200 slots (2 of the 50 steps cut" in padded
+    rounds = step_markdown({**entry, "evaluated_per_step": 1500.0})[2]
+    assert "from 60000 marched samples each, the density of 37500 of them evaluated)" in rounds
 
 
 @pytest.mark.parametrize("flags, warmup", [([], 300), (["--quick"], 30),

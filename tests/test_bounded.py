@@ -76,25 +76,40 @@ def test_field_head_within_the_bound(rt, dtype, rng, limit):
     accumulated = blocked(rt, rng, dtype, N, 6)
     bound, n = device_limit(rt, limit), min(limit, N)
     nb = n_blocks(n)
-    sigma, rgb, d_colour = rt.empty(N, dtype), rt.empty((N, 3), dtype), rt.empty(colour.shape,
-                                                                                 dtype)
-    for buffer in (sigma, rgb, d_colour):
+    sigma, density, rgb = rt.empty(N, dtype), rt.empty(N, dtype), rt.empty((N, 3), dtype)
+    d_colour = rt.empty(colour.shape, dtype)
+    for buffer in (sigma, density, rgb, d_colour):
         buffer.fill(np.nan)
     d_geo = accumulated.copy()
     d_geo[nb:].fill(np.nan)
     head.forward(geo, N, sigma, rgb, raw_colour=colour, limit=bound)
+    head.forward_density(geo, N, density, limit=bound)
     head.backward_colour(colour, drgb, d_colour, limit=bound)
     head.backward_density(geo, dsigma, d_geo, accumulate=True, limit=bound)
-    got = [a.get() for a in (sigma, rgb, d_colour, d_geo)]
+    got = [a.get() for a in (sigma, density, rgb, d_colour, d_geo)]
     if n:
         want = [a.get() for a in (
             *head.forward(geo[:nb], n, raw_colour=colour[:nb]),
             head.backward_colour(colour[:nb], drgb[:n], rt.empty((nb, 3, BLOCK), dtype)),
             head.backward_density(geo[:nb], dsigma[:n], accumulated[:nb], accumulate=True))]
+        want.insert(1, want[0])  # the density alone is the forward's
     else:
         want = [a[:0] for a in got]
-    for k, (g, w) in enumerate(zip(got, want)):  # sigma and rgb by samples, then blocked
-        assert_bounded(g, w, limit, blocks=k >= 2)
+    for k, (g, w) in enumerate(zip(got, want)):  # sigma, rgb by samples, then blocked
+        assert_bounded(g, w, limit, blocks=k >= 3)
+
+
+@pytest.mark.parametrize("limit", LIMITS)
+def test_hash_encoding_forward_within_the_bound(rt, dtype, rng, limit):
+    encoding = HashEncoding(rt, dtype, HashEncodingConfig(4, 2, 10, 4, 64))
+    table = encoding.init_table(3)
+    x = rt.to_device(to_blocked(rng.uniform(-1, 1, size=(N, 3)).astype(dtype)))
+    out = rt.empty((n_blocks(N), encoding.config.n_outputs, BLOCK), dtype)
+    out.fill(np.nan)
+    got = encoding.forward(x, table, N, out=out, limit=device_limit(rt, limit)).get()
+    n = min(limit, N)
+    want = encoding.forward(x[:n_blocks(n)], table, n).get() if n else got[:0]
+    assert_bounded(got, want, limit)
 
 
 @pytest.mark.parametrize("limit", LIMITS)

@@ -10,6 +10,7 @@ from clnerf.models.ngp import NGPConfig, NGPField
 from clnerf.models.tiny import TinyConfig, TinyField
 from clnerf.stages.blocked import to_blocked
 from clnerf.stages.field_head import FieldHead
+from clnerf.stages.sampling import REGION_ALIGN
 
 FIELDS = {
     "ngp": lambda rt, dtype: NGPField(rt, dtype, NGPConfig(n_levels=4, log2_table_size=10,
@@ -57,11 +58,15 @@ def test_head_density_alone_ignores_the_padding_lanes(rt, dtype, rng, density):
 
 
 @pytest.mark.parametrize("model", sorted(FIELDS))
-def test_a_forward_of_kept_samples_is_the_forward_that_encodes_them(rt, dtype, rng, model):
+@pytest.mark.parametrize("parts", [1, 3])
+def test_a_forward_of_kept_samples_is_the_forward_that_encodes_them(rt, dtype, rng, model,
+                                                                    parts):
     """Bit for bit, outputs and parameter gradients: forward(kept=(sources,
-    count)) of samples the last density() call evaluated (77 of 300, in 96
-    slots: the rest padding without gradient) against a forward that
-    encodes those positions itself."""
+    count)) of samples the density pass evaluated (77 of 300, in 96 slots:
+    the rest padding without gradient) against a forward that encodes those
+    positions itself. The pass is one density() call, or three bounded ones
+    (100 samples each in launches of 128, past them garbage positions) that
+    write their features REGION_ALIGN slots apart, as a cut's rounds do."""
     field = FIELDS[model](rt, dtype)
     marched, n, kept = 300, 96, 77
     x = rng.uniform(-1, 1, size=(marched, 3)).astype(dtype)
@@ -76,10 +81,21 @@ def test_a_forward_of_kept_samples_is_the_forward_that_encodes_them(rt, dtype, r
     dsigma[:kept] = rng.normal(size=kept)
     drgb[:kept] = rng.normal(size=(kept, 3))
 
+    part = marched // parts
+    slots = sources if parts == 1 else sources // part * REGION_ALIGN + sources % part
+
     def run(reuse):
-        if reuse:
+        if reuse and parts == 1:
             field.density(rt.to_device(to_blocked(x)), marched)
-            kept_arg = (rt.to_device(np.concatenate([sources, np.full(n - kept, -5, np.int32)])),
+        elif reuse:
+            for j in range(parts):
+                garbage = rng.uniform(-50, 50, size=(128, 3)).astype(dtype)
+                garbage[:part] = x[j * part:(j + 1) * part]
+                field.density(rt.to_device(to_blocked(garbage)), 128,
+                              limit=rt.to_device(np.array([part], np.int32)),
+                              first=j * REGION_ALIGN)
+        if reuse:
+            kept_arg = (rt.to_device(np.concatenate([slots, np.full(n - kept, -5, np.int32)])),
                         rt.to_device(np.array([kept], np.int32)))
         else:
             kept_arg = None

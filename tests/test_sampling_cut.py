@@ -1,13 +1,15 @@
 """Cutting a marched batch behind its opaque fronts (Sampler.cut, training):
 against a host reference that repeats the kernel's sums operation by
 operation, in both precisions, with the capacity cap, rays without samples,
-huge, infinite and NaN densities."""
+huge, infinite and NaN densities, for one density pass over every marched
+sample and for rounds of a few samples of the rays still open."""
 
 import numpy as np
 import pytest
 from mutation import mutated_source
 
-from clnerf.stages.sampling import PackedSamples, Sampler
+from clnerf.stages.blocked import from_blocked
+from clnerf.stages.sampling import CutRounds, PackedSamples, Sampler
 
 
 def marched(rng, n_rays, dtype, most=40):
@@ -47,14 +49,64 @@ def reference_cut(info, t_starts, t_ends, sigma, transmittance, capacity, dtype)
     return np.stack([starts, rooms], axis=1), kept.astype(int), int(counts.sum())
 
 
-def run_cut(rt, stage, info, t_starts, t_ends, ray_indices, sigma, transmittance, capacity):
+class LookupDensity:
+    """The density callback of Sampler.cut for given densities of the
+    marched samples: sample s's sigma[s], looked up by the bits of its
+    position as sample_points makes it (so the rounds' positions must be
+    those bits). Counts the samples evaluated and records which sample
+    each slot of the density pass holds (``slot_samples``)."""
+
+    def __init__(self, rt, stage, samples, origins, directions, sigma):
+        self.rt, self.dtype = rt, stage.dtype
+        n = samples.t_starts.shape[0]
+        positions, _ = stage.points(samples, origins, directions)
+        rows = from_blocked(positions.get(), n)
+        self.index = {row.tobytes(): s for s, row in enumerate(rows)}
+        assert len(self.index) == n  # every sample at its own position
+        self.sigma, self.evaluated, self.slot_samples = sigma, 0, {}
+
+    def __call__(self, positions, n, limit, first):
+        m = min(n, int(limit.get()[0]))
+        samples = [self.index[row.tobytes()] for row in from_blocked(positions.get(), m)]
+        self.slot_samples.update({first + i: s for i, s in enumerate(samples)})
+        self.evaluated += m
+        sigma = np.full(n, np.nan, self.dtype)  # past the round: never read
+        sigma[:m] = self.sigma[samples]
+        return self.rt.to_device(sigma)
+
+
+def run_cut(rt, stage, info, t_starts, t_ends, ray_indices, sigma, transmittance, capacity,
+            rounds=(0, 16), rng=None):
+    """Sampler.cut of marched rays (random origins and directions: every
+    sample at its own position) with densities sigma, in those rounds;
+    returns (out, K, the LookupDensity)."""
     dev = rt.to_device
+    n_rays = info.shape[0]
+    rng = rng or np.random.default_rng(5)
+    origins = rng.normal(size=(n_rays, 3)).astype(stage.dtype)
+    directions = rng.normal(size=(n_rays, 3))
+    directions = (directions / np.linalg.norm(directions, axis=1, keepdims=True)).astype(
+        stage.dtype)
     samples = PackedSamples(dev(info), dev(t_starts), dev(t_ends), dev(ray_indices),
                             dev(np.array([t_starts.size], np.int32)))
-    out = PackedSamples.empty(rt, info.shape[0], capacity, stage.dtype, sources=True)
+    density = LookupDensity(rt, stage, samples, dev(origins), dev(directions), sigma)
+    out = PackedSamples.empty(rt, n_rays, capacity, stage.dtype, sources=True)
     kept_total = rt.empty(1, np.int32)
-    stage.cut(samples, dev(sigma), transmittance, out, kept_total)
-    return out, int(kept_total.get()[0])
+    state = CutRounds.empty(rt, n_rays, t_starts.size, stage.dtype, *rounds)
+    stage.cut(samples, dev(origins), dev(directions), None, density, transmittance, state,
+              out, kept_total)
+    return out, int(kept_total.get()[0]), density
+
+
+def evaluated_in_rounds(info, kept_counts, rounds):
+    """Samples a cut in ``rounds`` (n_rounds, round_samples) evaluates: a ray
+    is evaluated up to the first round's end at or past its kept count."""
+    n_rounds, k = rounds
+    total = 0
+    for (_, count), kept in zip(info, kept_counts):
+        ends = [j * k for j in range(1, n_rounds + 1) if j * k >= kept] + [count]
+        total += min(count, ends[0]) if kept else 0
+    return total
 
 
 def densities(rng, n, dtype, extremes=False):
@@ -69,15 +121,23 @@ def densities(rng, n, dtype, extremes=False):
     return sigma.astype(dtype)
 
 
+ROUNDS = [(0, 16), (3, 16), (2, 1), (5, 3)]  # (n_rounds, round_samples); 0: one pass
+
+
 @pytest.mark.parametrize("n_rays", [1, 77, 300])
 @pytest.mark.parametrize("extremes", [False, True])
 @pytest.mark.parametrize("transmittance", [1e-4, 0.5])
-def test_cut_matches_reference(rt, dtype, rng, n_rays, extremes, transmittance):
+@pytest.mark.parametrize("rounds", ROUNDS)
+def test_cut_matches_reference(rt, dtype, rng, n_rays, extremes, transmittance, rounds):
+    """The kept samples, their sources (each one's density-pass slot holds
+    it) and the samples evaluated: in rounds, only up to the end of the
+    round in which a ray's front is crossed."""
     stage = Sampler(rt, dtype)
     info, t0, t1, rays = marched(rng, n_rays, dtype)
     sigma = densities(rng, t0.size, dtype, extremes)
     capacity = max(16, t0.size)  # room for every sample: nothing capped
-    out, kept_total = run_cut(rt, stage, info, t0, t1, rays, sigma, transmittance, capacity)
+    out, kept_total, density = run_cut(rt, stage, info, t0, t1, rays, sigma, transmittance,
+                                       capacity, rounds, rng)
     want_info, kept, want_total = reference_cut(info, t0, t1, sigma, transmittance, capacity,
                                                 dtype)
     assert kept_total == want_total == kept.size
@@ -87,10 +147,17 @@ def test_cut_matches_reference(rt, dtype, rng, n_rays, extremes, transmittance):
     np.testing.assert_array_equal(out.t_starts.get()[:want_total], t0[kept])
     np.testing.assert_array_equal(out.t_ends.get()[:want_total], t1[kept])
     np.testing.assert_array_equal(out.ray_indices.get()[:want_total], rays[kept])
-    np.testing.assert_array_equal(out.sources.get()[:want_total], kept)
+    sources = out.sources.get()[:want_total]
+    np.testing.assert_array_equal([density.slot_samples[s] for s in sources], kept)
+    assert density.evaluated == evaluated_in_rounds(info, want_info[:, 1], rounds)
+    if rounds[0] and n_rays > 1:
+        assert density.evaluated < t0.size  # samples behind the fronts left out
+    if not rounds[0]:
+        assert density.evaluated == t0.size
 
 
-def test_capacity_caps_the_kept_samples_like_the_march(rt, dtype, rng):
+@pytest.mark.parametrize("rounds", [(0, 16), (3, 4)])
+def test_capacity_caps_the_kept_samples_like_the_march(rt, dtype, rng, rounds):
     """A ray that would pass slot C keeps its nearest samples below it,
     later rays none; total = C; K counts every sample in front of the cut."""
     stage = Sampler(rt, dtype)
@@ -98,7 +165,8 @@ def test_capacity_caps_the_kept_samples_like_the_march(rt, dtype, rng):
     sigma = densities(rng, t0.size, dtype)
     _, _, everything = reference_cut(info, t0, t1, sigma, 1e-4, t0.size, dtype)
     capacity = everything // 2 + 3
-    out, kept_total = run_cut(rt, stage, info, t0, t1, rays, sigma, 1e-4, capacity)
+    out, kept_total, density = run_cut(rt, stage, info, t0, t1, rays, sigma, 1e-4, capacity,
+                                       rounds, rng)
     want_info, kept, _ = reference_cut(info, t0, t1, sigma, 1e-4, capacity, dtype)
     assert kept_total == everything and int(out.total.get()[0]) == capacity == kept.size
     got_info = out.packed_info.get()
@@ -106,62 +174,89 @@ def test_capacity_caps_the_kept_samples_like_the_march(rt, dtype, rng):
     assert (got_info[:, 0] + got_info[:, 1] <= capacity)[got_info[:, 1] > 0].all()
     np.testing.assert_array_equal(out.t_starts.get(), t0[kept])
     np.testing.assert_array_equal(out.ray_indices.get(), rays[kept])
-    np.testing.assert_array_equal(out.sources.get(), kept)
+    np.testing.assert_array_equal([density.slot_samples[s] for s in out.sources.get()], kept)
 
 
-def test_transparent_rays_keep_every_sample_and_opaque_ones_one(rt, dtype, rng):
+@pytest.mark.parametrize("rounds", [(0, 16), (2, 5)])
+def test_transparent_rays_keep_every_sample_and_opaque_ones_one(rt, dtype, rng, rounds):
     """sigma = 0 keeps whole rays; an infinitely dense first sample keeps
-    only that one."""
+    only that one (and, in rounds, only the first round is evaluated)."""
     stage = Sampler(rt, dtype)
     info, t0, t1, rays = marched(rng, 50, dtype)
-    out, kept = run_cut(rt, stage, info, t0, t1, rays, np.zeros(t0.size, dtype), 1e-4, t0.size)
+    out, kept, _ = run_cut(rt, stage, info, t0, t1, rays, np.zeros(t0.size, dtype), 1e-4,
+                           t0.size, rounds, rng)
     np.testing.assert_array_equal(out.packed_info.get(), info)
     assert kept == t0.size
-    out, kept = run_cut(rt, stage, info, t0, t1, rays, np.full(t0.size, np.inf, dtype), 1e-4,
-                        t0.size)
+    out, kept, density = run_cut(rt, stage, info, t0, t1, rays,
+                                 np.full(t0.size, np.inf, dtype), 1e-4, t0.size, rounds, rng)
     np.testing.assert_array_equal(out.packed_info.get()[:, 1], np.minimum(info[:, 1], 1))
+    first_round = rounds[1] if rounds[0] else info[:, 1].max()
+    assert density.evaluated == np.minimum(info[:, 1], first_round).sum()
 
 
 def test_bad_arguments_are_refused(rt):
     stage = Sampler(rt, np.float32)
     samples = PackedSamples.empty(rt, 4, 16, np.float32)
-    sigma = rt.zeros(16, np.float32)
+    rays = rt.zeros((4, 3), np.float32)
 
-    def out(n_rays=4, sources=True, dtype=np.float32):
-        return PackedSamples.empty(rt, n_rays, 16, dtype, sources=sources)
+    def density(positions, n, limit, first):
+        return rt.zeros(n, np.float32)
+
+    def out(n_rays=4, sources=True):
+        return PackedSamples.empty(rt, n_rays, 16, np.float32, sources=sources)
+
+    def cut(out=out(), transmittance=1e-4, rounds=CutRounds.empty(rt, 4, 16, np.float32),
+            origins=rays, samples=samples):
+        stage.cut(samples, origins, rays, None, density, transmittance, rounds, out,
+                  rt.empty(1, np.int32))
 
     with pytest.raises(ValueError, match="packed_info"):
-        stage.cut(samples, sigma, 1e-4, out(n_rays=5), rt.empty(1, np.int32))
+        cut(out=out(n_rays=5))
     with pytest.raises(ValueError, match="no sources"):
-        stage.cut(samples, sigma, 1e-4, out(sources=False), rt.empty(1, np.int32))
+        cut(out=out(sources=False))
     with pytest.raises(ValueError, match="transmittance"):
-        stage.cut(samples, sigma, 1.0, out(), rt.empty(1, np.int32))
-    with pytest.raises(TypeError, match="sigma"):
-        stage.cut(samples, rt.zeros(16, np.float64), 1e-4, out(), rt.empty(1, np.int32))
+        cut(transmittance=1.0)
+    with pytest.raises(ValueError, match="rounds for 5"):
+        cut(rounds=CutRounds.empty(rt, 5, 16, np.float32))
+    with pytest.raises(ValueError, match="48 marched slots, rounds for at most 16"):
+        cut(samples=PackedSamples.empty(rt, 4, 48, np.float32))
+    with pytest.raises(TypeError, match="origins"):
+        cut(origins=rt.zeros((4, 3), np.float64))
+    with pytest.raises(ValueError, match="round_samples >= 1"):
+        CutRounds.empty(rt, 4, 16, np.float32, 2, 0)
 
 
 @pytest.mark.parametrize("old, new", [
-    ("tau < tau_cut", "tau <= tau_cut"),
+    ("consumed < claimed && tau < tau_cut", "consumed < claimed && tau <= tau_cut"),
     ("min(kept_total[0], capacity)", "kept_total[0]"),
     ("cut_t_ends[start + k] = t_ends[first + k]", "cut_t_ends[start + k] = t_starts[first + k]"),
-    ("cut_sources[start + k] = first + k", "cut_sources[start + k] = start + k"),
+    ("\n                                 - j * round_samples;", ";"),
+    ("const int n = min(round_samples, packed.s1 - claimed);",
+     "const int n = min(round_samples + 1, packed.s1 - claimed);"),
 ])
 def test_mutations_are_caught(rt, rng, old, new):
     """The reference comparison notices a broken cut (the <= mutation with
-    a cut at tau exactly reached: opaque samples of optical depth tau_cut)."""
+    a cut at tau exactly reached: empty samples, then one of optical depth
+    tau_cut, the third of a ray, so that a ray's kept samples span rounds of 2)."""
     stage = Sampler(rt, np.float64, source=mutated_source("sampling.cl", old, new))
     info, t0, t1, rays = marched(rng, 60, np.float64)
     sigma = densities(rng, t0.size, np.float64)
-    first = info[info[:, 1] > 1, 0]  # the first sample of rays with several: depth exactly 1
-    sigma[first] = 1 / (t1[first] - t0[first])
+    starts = info[info[:, 1] > 3, 0]  # rays of more than three samples: depth exactly 1 at the 3rd
+    sigma[starts] = sigma[starts + 1] = 0
+    sigma[starts + 2] = 1 / (t1[starts + 2] - t0[starts + 2])
     transmittance = float(np.exp(-1.0))
-    everything = reference_cut(info, t0, t1, sigma, transmittance, t0.size, np.float64)[2]
+    uncapped, _, everything = reference_cut(info, t0, t1, sigma, transmittance, t0.size,
+                                            np.float64)
     capacity = everything // 2  # capped
-    out, _ = run_cut(rt, stage, info, t0, t1, rays, sigma, transmittance, capacity)
+    rounds = (3, 2)
+    out, _, density = run_cut(rt, stage, info, t0, t1, rays, sigma, transmittance, capacity,
+                              rounds, rng)
     want_info, kept, _ = reference_cut(info, t0, t1, sigma, transmittance, capacity, np.float64)
+    sources = out.sources.get()[:kept.size]
     same = (np.array_equal(out.packed_info.get(), want_info) and out.total.get()[0] == kept.size
             and np.array_equal(out.t_ends.get()[:kept.size], t1[kept])
-            and np.array_equal(out.sources.get()[:kept.size], kept))
+            and np.array_equal([density.slot_samples.get(s, -1) for s in sources], kept)
+            and density.evaluated == evaluated_in_rounds(info, uncapped[:, 1], rounds))
     assert not same
 
 

@@ -45,11 +45,13 @@ def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch, cut):
     """No host read in the steady-state step (issue 15): with the ngp recipe
     (occupancy grid, marching, samples cut behind opaque fronts, adapted
     batch; grid updates every 4 steps), 16 steps after a warm-up make no
-    blocking read and never finish the queue; each enqueues two reads
+    blocking read and never finish the queue; each enqueues three reads
     without waiting (the next step's marched total, its own cut's kept
-    count), each grid update one more (the next update's cell count), and a
-    step waits only for reads an earlier step enqueued, which the device
-    reaches before that earlier step's network work. Without a cut (a scene
+    count and the sizes of its rounds, counted once they arrive), each grid
+    update one more (the next update's cell count), and a step waits only
+    for two reads an earlier step enqueued (the marched total and the kept
+    count), which the device reaches before that earlier step's network
+    work. Without a cut (a scene
     that keeps most of its samples is cut only every CUT_RECHECK steps; here
     every step is cut, or none) a step enqueues and waits for one read."""
     trainer = small_ngp_trainer(rt, monkeypatch, cut)
@@ -91,11 +93,10 @@ def test_a_step_waits_only_for_what_the_step_before_sent(rt, monkeypatch, cut):
     assert len(events) == len(reads) + len(waits), events  # nothing else
     updates = sum(1 for s in range(first, first + steps) if s % config.grid_update_every == 0)
     assert config.cut_transmittance > 0
-    per_step = 2 if cut else 1
     assert trainer.cuts == (12 + steps if cut else 1), trainer.cuts
-    assert len(reads) == per_step * steps + updates == (36 if cut else 20), events
+    assert len(reads) == (3 if cut else 1) * steps + updates == (52 if cut else 20), events
     assert all(step > enqueued_in for _, step, enqueued_in in waits), waits
-    assert len(waits) == per_step * steps + updates, waits
+    assert len(waits) == (2 if cut else 1) * steps + updates, waits
     assert trainer.cut_overflows == 0
     loss, _ = trainer.last_loss()
     assert np.isfinite(loss)
@@ -118,6 +119,9 @@ def test_samples_seen_counts_samples_not_padding(rt, monkeypatch, cut):
     assert trainer.cuts == (20 if cut else 1)
     counted = sum(map(min, samples, slots))
     assert trainer.samples_seen == counted < sum(slots), (samples, slots)
+    # the density passes left out samples behind the fronts, never the kept ones
+    if cut:
+        assert sum(samples) <= trainer.samples_evaluated < trainer.samples_marched
     # what diagnose reads of the last step: a cut one's samples, not the padding
     # after them (uncut, the network ran over its slots)
     outputs = dict(trainer.renderer.stage_outputs())

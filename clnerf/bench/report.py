@@ -127,14 +127,17 @@ def markdown(report: dict) -> str:
 
 def _cuts(entry: dict) -> str:
     """How many of the recorded steps were cut behind their opaque fronts,
-    and the samples their density passes marched (bench JSON of revisions
-    before cut_steps: none)."""
+    the samples their density passes marched and evaluated (bench JSON of
+    revisions before cut_steps: none; before evaluated_per_step: marched)."""
     cuts = entry.get("cut_steps")
     if not cuts:
         return ""
     marched = entry["marched_per_step"] * entry["steps"] / cuts
+    evaluated = entry.get("evaluated_per_step")
+    density = ("" if evaluated is None else
+               f", the density of {evaluated * entry['steps'] / cuts:.0f} of them evaluated")
     return (f" ({cuts} of the {entry['steps']} steps cut behind their opaque fronts, "
-            f"from {marched:.0f} marched samples each)")
+            f"from {marched:.0f} marched samples each{density})")
 
 
 def _padding(entry: dict) -> str:

@@ -23,9 +23,10 @@ Rates, where a stage has a work model: ``mlp`` counts flops (2 per
 multiply-add; a backward counts twice its forward: dW and dx), against the
 float32 FMA ceiling; ``encoding_hash`` counts the table values it gathers
 (forward) and scatters (backward), against the copy ceiling. Both count
-the density pass over every marched sample of a step whose batch is cut
-behind its opaque fronts (``TrainConfig.cut_transmittance``) besides the
-network samples' forward and backward.
+the samples the density pass of a step whose batch is cut behind its
+opaque fronts (``TrainConfig.cut_transmittance``) evaluates (in rounds, most
+of those behind the fronts never: ``evaluated_per_step`` of
+``marched_per_step``) besides the network samples' forward and backward.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def forward_flops(networks) -> float:
 
 def work_per_sample(field, itemsize: int) -> dict:
     """stage -> (metric, work of one network sample through forward and
-    backward, work of one marched sample through the density pass of a cut:
+    backward, work of one sample through the density pass of a cut:
     the hash encoding and ``field.DENSITY_NETWORKS`` forward): mlp flops,
     encoding_hash bytes of table values moved."""
     work = {}
@@ -101,8 +102,9 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     for _ in range(warmup):
         trainer.step()
     rt.finish()
-    samples_before, slots_before, marched_before, cuts_before = (
-        trainer.samples_seen, trainer.network_slots, trainer.samples_marched, trainer.cuts)
+    samples_before, slots_before, marched_before, evaluated_before, cuts_before = (
+        trainer.samples_seen, trainer.network_slots, trainer.samples_marched,
+        trainer.samples_evaluated, trainer.cuts)
     start = time.perf_counter()
     with rt.recording() as events:
         for _ in range(plan.steps):
@@ -111,7 +113,8 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
     wall = time.perf_counter() - start
     samples = (trainer.samples_seen - samples_before) / plan.steps
     slots = (trainer.network_slots - slots_before) / plan.steps  # the launches' sizes
-    marched = (trainer.samples_marched - marched_before) / plan.steps  # by cut density passes
+    marched = (trainer.samples_marched - marched_before) / plan.steps  # of the cut steps
+    evaluated = (trainer.samples_evaluated - evaluated_before) / plan.steps  # by their density
     cut_steps = trainer.cuts - cuts_before
     seconds: dict[str, float] = defaultdict(float)
     launches: dict[str, int] = defaultdict(int)
@@ -135,7 +138,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
             metric, per_sample, per_marched = work[stage]
             # a cut step's network pass runs over its samples, not the padding
             # slots after them (kernels/common.h, "Bounded kernels")
-            rate = (per_sample * samples + per_marched * marched) / seconds[stage] * 1e-9
+            rate = (per_sample * samples + per_marched * evaluated) / seconds[stage] * 1e-9
             entry.update(metric=metric, rate=rate,
                          fraction_of_ceiling=rate / ceiling[metric] if ceiling[metric] else None)
         stages.append(entry)
@@ -143,6 +146,7 @@ def break_down(rt, dataset, model: str, plan: StepPlan, ceilings) -> dict:
             "width": dataset.width, "dtype": config.dtype, "warmup_steps": warmup,
             "steps": plan.steps, "rays_per_step": trainer.batch_rays,
             "samples_per_step": samples, "slots_per_step": slots, "marched_per_step": marched,
+            "evaluated_per_step": evaluated,
             "cut_steps": cut_steps,
             "samples_per_s": samples / wall_s,
             "wall_ms": 1e3 * wall_s, "kernel_ms": 1e3 * kernel_s,

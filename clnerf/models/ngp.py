@@ -18,12 +18,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import pyopencl as cl
+
 from ..stages.blocked import BLOCK, n_blocks
 from ..stages.encoding_hash import HashEncoding, HashEncodingConfig
 from ..stages.encoding_sh import N_OUTPUTS as SH_FEATURES
 from ..stages.encoding_sh import SphericalHarmonicsEncoding
 from ..stages.field_head import DENSITY_DEFINES, FieldHead
 from ..stages.mlp import MLP, MLPConfig
+from ..stages.sampling import REGION_ALIGN
 from .checks import refuse_invalid
 
 # Training settings (clnerf.run.step.TrainConfig fields) this model learns
@@ -94,8 +97,10 @@ class NGPField:
         self.head = FieldHead(rt, dtype, config.density, config.density_bias)
         self._capacity = -1
         self._limit = None  # the device bound of the last forward (kept count) or None
-        # hash features of the last density() call: real [NB', L F, 16], grown on demand
+        # hash features of the density pass: real [NB', L F, 16], grown on demand,
+        # and views of it from the slots density() calls wrote at
         self._density_encoded = self.rt.empty((0, n_hash, BLOCK), self.dtype)
+        self._density_views = {}
 
     def _grow(self, n: int):
         """Encoding, head and gradient buffers for at least n samples."""
@@ -119,10 +124,11 @@ class NGPField:
             positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
             directions: real [NB, 3, 16] blocked unit directions.
             kept: None, or (sources int32 [>= n], count int32 [1]) when the
-                samples are ones the last :meth:`density` call evaluated
-                (a cut batch): sample s < count[0] is its sample sources[s],
-                the rest are padding. Their hash features are then copied
-                from that call (:meth:`HashEncoding.gather`) instead of
+                samples are ones the density pass evaluated (the
+                :meth:`density` calls of a cut batch's rounds): sample s <
+                count[0] is the pass's slot sources[s], the rest are
+                padding. Their hash features are then copied from the pass
+                (:meth:`HashEncoding.gather`) instead of
                 encoded again, and the rest of this forward and its backward
                 are bounded by count (kernels/common.h, "Bounded kernels"):
                 the padding, about a tenth of the slots (CUT_ROOM in
@@ -148,27 +154,55 @@ class NGPField:
         return self.head.forward(self._geo, n, self._sigma[:n], self._rgb[:n],
                                  raw_colour=self._raw_colour, limit=limit)
 
-    def density(self, positions, n: int):
+    def density(self, positions, n: int, limit=None, first: int = 0):
         """Density alone of n samples: the hash encoding, the density network
         and the density activation (the colour network, a third of the
         field's forward work, is left out).
 
         Args:
             positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
+            limit: int32 [1] device bound on n, or None (a cut's round:
+                the samples past it are neither read nor written).
+            first: the slot of the density pass's hash features these
+                samples' go to (0, or a multiple of REGION_ALIGN: a cut's
+                rounds, clnerf.stages.sampling.CutRounds), for a forward of
+                some of them (see ``kept``); the other slots keep theirs.
         Returns:
             sigma real [n], owned by the field (overwrites what the last
-            forward saved for its backward; the hash features stay for a
-            forward of some of these samples, see ``kept``).
+            forward saved for its backward and the last density call's).
         """
         self._grow(n)
         nb = n_blocks(n)
-        if self._density_encoded.shape[0] < nb:
-            self._density_encoded = self.rt.empty((nb, *self._density_encoded.shape[1:]),
-                                                  self.dtype)
-        encoded = self.encoding.forward(positions, self.table, n,
-                                        out=self._density_encoded[:nb])
-        return self.head.forward_density(self.density_net.forward(encoded, n), n,
-                                         self._sigma[:n])
+        encoded = self.encoding.forward(positions, self.table, n, limit=limit,
+                                        out=self._density_features(first, nb))
+        raw = self.density_net.forward(encoded, n, limit=limit)
+        return self.head.forward_density(raw, n, self._sigma[:n], limit=limit)
+
+    def _density_features(self, first: int, nb: int):
+        """Blocks first / 16 .. first / 16 + nb of the density pass's hash
+        features, real [nb, L F, 16]: a sub-buffer view from slot ``first``
+        on (grown, keeping what it holds, when too small)."""
+        features = self._density_encoded
+        end = first // BLOCK + nb
+        if features.shape[0] < end:
+            grown = self.rt.empty((max(end, 2 * features.shape[0]), *features.shape[1:]),
+                                  self.dtype)
+            if features.size:
+                cl.enqueue_copy(self.rt.queue, grown.base_data, features.base_data,
+                                byte_count=features.nbytes)
+            self._density_encoded, self._density_views = grown, {}
+            features = grown
+        if first == 0:
+            return features[:nb]
+        if first % REGION_ALIGN:
+            raise ValueError(f"ngp density: first must be a multiple of {REGION_ALIGN}, "
+                             f"got {first}")
+        view = self._density_views.get(first)
+        if view is None:
+            rows = features.shape[0] - first // BLOCK
+            view = self._density_views[first] = self.rt.sub_array(
+                features, first * features.shape[1], (rows, *features.shape[1:]))
+        return view[:nb]
 
     def backward(self, dsigma, drgb, n: int):
         """Parameter gradients from dsigma real [n] and drgb real [n, 3] of the

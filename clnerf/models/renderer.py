@@ -16,8 +16,9 @@ the batch is marched (:meth:`Renderer.march`); a trainer marches each
 step's rays during the step before, so the total it waits for was made
 before the work it leaves queued, and the device never runs dry. A
 training batch may be cut behind its rays' opaque fronts first
-(:meth:`Renderer.cut_behind`: a density pass over the marched samples,
-then the network over the samples in front of them).
+(:meth:`Renderer.cut_behind`: a density pass over the marched samples in
+rounds of the rays still open, then the network over the samples in front
+of the fronts).
 """
 
 from __future__ import annotations
@@ -33,10 +34,14 @@ from ..stages.appearance import Appearance, held_out_transform
 from ..stages.blocked import BLOCK, n_blocks
 from ..stages.composite import Composite, distortion_defines
 from ..stages.rays import Rays
-from ..stages.sampling import PackedSamples, Sampler
+from ..stages.sampling import CutRounds, PackedSamples, Sampler
 
 
 GROW_AT = 0.75  # a marched batch filling more of its sample slots doubles the next ones
+# A cut's density pass (Renderer.cut_behind): rounds of the next 16 samples of the rays
+# still open, three before one of all the rest (lego 800x800: 0.61 of the marched samples
+# evaluated instead of all, the kept ones 0.42; README, "The density pass in rounds")
+CUT_ROUNDS, CUT_ROUND_SAMPLES = 3, 16
 
 
 @dataclass(frozen=True)
@@ -208,25 +213,31 @@ class Renderer:
         """
         return self.render(self.march(origins, directions, seed, step, jitter), background)
 
-    def cut_behind(self, batch: "RayBatch", transmittance: float, slots: int):
+    def cut_behind(self, batch: "RayBatch", transmittance: float, slots: int,
+                   rounds: int = CUT_ROUNDS, round_samples: int = CUT_ROUND_SAMPLES):
         """Leave the samples behind its rays' opaque fronts out of a marched
-        batch (training): the field's density alone over its marched samples
-        (:meth:`evaluated_slots`), then :meth:`Sampler.cut` keeps each ray's
-        samples in front of the point where its transmittance falls below
-        ``transmittance``, in at most ``slots`` slots (rounded up to a
-        multiple of 16, at most the marched slots; a ray that would pass
-        them keeps its nearest samples below, later rays none). The batch
-        then renders those (:meth:`render` runs the network over the slots);
-        the number kept, uncapped, starts on its way to the host
-        (``batch.kept``, a PendingRead of int32 [1])."""
+        batch (training): :meth:`Sampler.cut` keeps each ray's samples in
+        front of the point where its transmittance falls below
+        ``transmittance``, from the field's density alone, evaluated in
+        ``rounds`` rounds of the next ``round_samples`` samples of each ray
+        still open and one of the rest (:class:`CutRounds`; the same cut for
+        any rounds, most samples behind the fronts never evaluated), in at
+        most ``slots`` slots (rounded up to a multiple of 16, at most the
+        marched slots, :meth:`evaluated_slots`; a ray that would pass them
+        keeps its nearest samples below, later rays none). The batch then
+        renders those (:meth:`render` runs the network over the slots); the
+        number kept, uncapped, starts on its way to the host (``batch.kept``,
+        a PendingRead of int32 [1]), after the number evaluated
+        (``batch.evaluated``)."""
         marched = self.evaluated_slots(batch)
         s = batch.buffers
         slots = min(marched, max(BLOCK, -(-slots // BLOCK) * BLOCK))
-        positions, _ = self._positions(s.samples.first(marched), batch)
-        sigma = self.field.density(positions, marched)
-        batch.samples = self.sampler.cut(s.samples.first(marched), sigma, transmittance,
-                                         s.cut_samples(slots), s.kept_total)
+        state = s.cut_rounds(rounds, round_samples)
+        batch.samples = self.sampler.cut(
+            s.samples.first(marched), batch.origins, batch.directions, self.bounds.aabb,
+            self.field.density, transmittance, state, s.cut_samples(slots), s.kept_total)
         batch.marched, batch.slots = marched, slots
+        batch.evaluated = EvaluatedCount(self.rt.read_later(state.counts), state)
         batch.kept = self.rt.read_later(s.kept_total)
 
     def _positions(self, samples: PackedSamples, batch: "RayBatch"):
@@ -318,7 +329,7 @@ class BatchBuffers:
         """Sample buffers of C = capacity slots (the old samples are dropped)."""
         self.samples = PackedSamples.empty(self.rt, self.n_rays, capacity, self.dtype)
         self.capacity = capacity
-        self._cut = None
+        self._cut = self._rounds = None
         self.kept_total = self.rt.empty(1, np.int32)  # int32 [1]: K of the last cut
 
     def cut_samples(self, slots: int) -> PackedSamples:
@@ -328,6 +339,14 @@ class BatchBuffers:
             self._cut = PackedSamples.empty(self.rt, self.n_rays, self.capacity, self.dtype,
                                             sources=True)
         return self._cut.first(slots)
+
+    def cut_rounds(self, n_rounds: int, round_samples: int) -> CutRounds:
+        """The state of a cut of this batch in those rounds, kept for the next cuts."""
+        r = self._rounds
+        if r is None or (r.n_rounds, r.round_samples) != (n_rounds, round_samples):
+            self._rounds = CutRounds.empty(self.rt, self.n_rays, self.capacity, self.dtype,
+                                           n_rounds, round_samples)
+        return self._rounds
 
 
 @dataclass
@@ -346,6 +365,21 @@ class RayBatch:
     samples: PackedSamples | None = None  # what cut_behind kept (None: the marched ones)
     marched: int | None = None  # the marched slots, once cut_behind cut them to `slots`
     kept: PendingRead | None = None  # the number cut_behind kept, on its way
+    evaluated: "EvaluatedCount | None" = None  # ... and the number its density pass evaluated
+
+
+@dataclass(frozen=True)
+class EvaluatedCount:
+    """The samples a cut's density pass evaluated, on their way to the host
+    (the sizes of its rounds)."""
+
+    counts: PendingRead  # of CutRounds.counts
+    rounds: CutRounds
+
+    def arrived(self) -> int | None:
+        """The count, if its copy has arrived (never waits); else None."""
+        counts = self.counts.arrived()
+        return None if counts is None else self.rounds.evaluated(counts)
 
 
 def balanced_chunk(n: int, chunk: int) -> int:

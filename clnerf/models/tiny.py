@@ -95,14 +95,17 @@ class TinyField:
         self._raw = self.mlp.forward(encoded, n)
         return self.head.forward(self._raw, n, self._sigma[:n], self._rgb[:n])
 
-    def density(self, positions, n: int):
+    def density(self, positions, n: int, limit=None, first: int = 0):
         """Density alone of n samples (the one network computes the colour
         too; only the density activation is applied). positions: real
-        [NB, 3, 16] blocked, in [-1, 1]^3. Returns sigma real [n], owned by
-        the field (overwrites what the last forward saved for its backward)."""
+        [NB, 3, 16] blocked, in [-1, 1]^3; limit: int32 [1] device bound on
+        n, or None; first: unused (a forward encodes its positions again,
+        see ``kept``). Returns sigma real [n], owned by the field
+        (overwrites what the last forward saved for its backward)."""
         self._grow(n)
         encoded = self.encoding.forward(positions, n, out=self._encoded[:n_blocks(n)])
-        return self.head.forward_density(self.mlp.forward(encoded, n), n, self._sigma[:n])
+        raw = self.mlp.forward(encoded, n, limit=limit)
+        return self.head.forward_density(raw, n, self._sigma[:n], limit=limit)
 
     def backward(self, dsigma, drgb, n: int):
         """Parameter gradients from dsigma real [n] and drgb real [n, 3] of

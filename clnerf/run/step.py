@@ -146,9 +146,10 @@ class Trainer:
             self.alpha = rt.to_device(train.alpha.astype(dtype))
         self.step_count = 0
         self._samples_counted = 0  # network samples of the steps counted (samples_seen)
-        self._uncounted = []  # (kept PendingRead, slots) of cut steps not counted yet
+        self._uncounted = []  # the RayBatch and slots of cut steps not counted yet
         self.network_slots = 0  # slots the network passes were launched for (with padding)
         self.samples_marched = 0  # marched samples of all cut steps (the density pass)
+        self._evaluated = 0  # of those, the ones the density passes counted so far evaluated
         self.samples_per_ray = float(config.n_samples)  # running mean, for the batch size
         self.kept_share = 1.0  # of the marched samples, by the last cut (1: none yet)
         self.cuts = 0  # steps whose batch was cut
@@ -254,19 +255,32 @@ class Trainer:
         """Count a step's network samples: the marched ones of ``rays`` (known
         to the host already) if uncut, else its kept count, once it arrives."""
         if rays.kept is not None:
-            self._uncounted.append((rays.kept, slots))
+            self._uncounted.append((rays, slots))
         else:
             marched = rays.marched_samples
             self._samples_counted += slots if marched is None else marched
         self._count_arrived()
 
+    @property
+    def samples_evaluated(self) -> int:
+        """Samples the cut steps' density passes evaluated (of their marched
+        ones: the rounds leave out most of those behind the opaque fronts,
+        clnerf.stages.sampling.CutRounds); a device count, lagging as
+        :attr:`samples_seen` does."""
+        self._count_arrived()
+        return self._evaluated
+
     def _count_arrived(self):
-        """Add the kept counts that have reached the host (in step order)."""
+        """Add the kept and evaluated counts of the cuts whose copies have
+        reached the host (in step order)."""
         while self._uncounted:
-            kept = self._uncounted[0][0].arrived()
-            if kept is None:
+            rays, slots = self._uncounted[0]
+            kept, evaluated = rays.kept.arrived(), rays.evaluated.arrived()
+            if kept is None or evaluated is None:
                 return
-            self._samples_counted += min(int(kept[0]), self._uncounted.pop(0)[1])
+            self._samples_counted += min(int(kept[0]), slots)
+            self._evaluated += evaluated
+            self._uncounted.pop(0)
 
     def _learn_kept_share(self, previous):
         """The share of its marched samples the cut of the step before

@@ -209,10 +209,11 @@ class HashEncoding(Stage):
             raise ValueError(f"hash encoding: {name} must have shape {list(shape)}, "
                              f"got {list(array.shape)}")
 
-    def forward(self, x, table, n_samples: int, out=None):
+    def forward(self, x, table, n_samples: int, out=None, limit=None):
         """Features of the first n_samples positions; padded samples give 0.
 
-        x: real [NB, 3, 16] in [-1, 1]; table: real [rows, F].
+        x: real [NB, 3, 16] in [-1, 1]; table: real [rows, F]; limit: int32
+        [1] device bound on n_samples, or None (:meth:`Stage.bound`).
         Returns y: real [NB, L F, 16].
         """
         blocks = n_blocks(n_samples)
@@ -221,7 +222,7 @@ class HashEncoding(Stage):
         # y: real [NB, L F, 16]
         y = output(self.rt, out, (blocks, self.config.n_outputs, BLOCK), self.dtype, "y")
         self.rt.launch(self._forward_kernel, (blocks, self.config.n_levels), FORWARD_LOCAL,
-                       np.int32(n_samples), x, table, y)
+                       np.int32(n_samples), self.bound(limit), x, table, y)
         return y
 
     def gather(self, y_from, sources, count, n_samples: int, out=None):

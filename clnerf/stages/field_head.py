@@ -100,10 +100,12 @@ class FieldHead(Stage):
                        sigma, rgb)
         return sigma, rgb
 
-    def forward_density(self, raw, n_samples: int, sigma=None):
+    def forward_density(self, raw, n_samples: int, sigma=None, limit=None):
         """Enqueue the density alone: ``sigma_n = density(x_n + density_bias)``
-        of the first ``n_samples`` samples (what an occupancy update or a
-        density lattice needs; no colour is computed).
+        of the first ``n_samples`` samples (what an occupancy update, a
+        density lattice or a cut's round needs; no colour is computed), or
+        of the first min(n_samples, limit[0]) with a device bound ``limit``
+        (int32 [1], :meth:`Stage.bound`).
 
         Args:
             raw: real [NB, F, 16] blocked, feature 0 the raw density.
@@ -116,8 +118,8 @@ class FieldHead(Stage):
         self._check_raw(raw, n_samples)
         sigma = output(self.rt, sigma, (n_samples,), self.dtype, "sigma")
         # raw: real [NB, F, 16] -> sigma: real [S]; one work-item per block
-        self.rt.launch(self._density_forward, raw.shape[0], LOCAL_SIZE, n_samples, raw,
-                       raw.shape[1], self.density_bias, sigma)
+        self.rt.launch(self._density_forward, raw.shape[0], LOCAL_SIZE, n_samples,
+                       self.bound(limit), raw, raw.shape[1], self.density_bias, sigma)
         return sigma
 
     def backward(self, raw, dsigma, drgb, draw=None):

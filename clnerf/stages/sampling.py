@@ -63,6 +63,69 @@ class PackedSamples:
                              None if self.sources is None else self.sources[:n])
 
 
+INT_MAX = np.iinfo(np.int32).max
+REGION_ALIGN = 1024  # a density pass's rounds start at multiples of this many slots
+
+
+@dataclass
+class CutRounds:
+    """The per-ray state of :meth:`Sampler.cut` and the buffers its rounds
+    reuse: ``n_rounds`` rounds of the next ``round_samples`` samples of each
+    ray still open, then one of all the samples left (``n_rounds`` 0: one
+    density pass over every marched sample).
+
+    The density pass's outputs (a field's hash features, kept for the
+    network pass) hold round j from slot j * :meth:`region` on: rounds
+    start at multiples of REGION_ALIGN slots, so that each is a sub-buffer
+    at an origin every OpenCL device accepts (CL_DEVICE_MEM_BASE_ADDR_ALIGN,
+    e.g. 1024 bits on PoCL, 4096 on NVIDIA's driver).
+    """
+
+    n_rounds: int
+    round_samples: int
+    ray_state: cla.Array     # int32 [R, 2]: (consumed, claimed) samples of each ray
+    ray_tau: cla.Array       # real [R]: optical depth of the consumed samples
+    round_starts: cla.Array  # int32 [n_rounds + 1, R]: each ray's first slot in a round
+    counts: cla.Array        # int32 [(n_rounds + 2) * stride]: the rounds' sizes, and
+    totals: list             # views of them (n_rounds + 2 of int32 [1]) for the launches
+    positions: cla.Array     # real [NB, 3, 16]: a round's sample positions (C slots)
+
+    @classmethod
+    def empty(cls, rt, n_rays: int, capacity: int, dtype, n_rounds: int = 0,
+              round_samples: int = 16) -> "CutRounds":
+        """Buffers for cutting R = n_rays rays of at most C = capacity
+        marched samples."""
+        if n_rounds < 0 or round_samples < 1:
+            raise ValueError(f"cut rounds: need n_rounds >= 0 and round_samples >= 1, got "
+                             f"{n_rounds} and {round_samples}")
+        stride = max(1, rt.sub_buffer_align // 4)  # int32s between two rounds' totals
+        counts = rt.zeros((n_rounds + 2) * stride, np.int32)
+        return cls(n_rounds, round_samples, rt.empty((n_rays, 2), np.int32),
+                   rt.empty(n_rays, dtype), rt.empty((n_rounds + 1, n_rays), np.int32),
+                   counts, [rt.sub_array(counts, j * stride, 1) for j in range(n_rounds + 2)],
+                   rt.empty((n_blocks(capacity), 3, BLOCK), dtype))
+
+    def evaluated(self, counts: np.ndarray) -> int:
+        """The samples whose densities the last cut evaluated, from a host
+        copy of :attr:`counts`."""
+        stride = counts.size // len(self.totals)
+        return int(counts[:-stride:stride].sum())
+
+    @property
+    def n_rays(self) -> int:
+        return self.ray_tau.shape[0]
+
+    @property
+    def capacity(self) -> int:
+        return self.positions.shape[0] * BLOCK
+
+    @property
+    def region(self) -> int:
+        """Slots between two rounds' first outputs in the density pass: the
+        capacity rounded up to a multiple of REGION_ALIGN."""
+        return -(-self.capacity // REGION_ALIGN) * REGION_ALIGN
+
+
 class Sampler(Stage):
     """Kernels of ``sampling.cl``: packing scan, stratified and marched
     samples, points."""
@@ -184,7 +247,8 @@ class Sampler(Stage):
                        samples.t_ends, samples.ray_indices, samples.total)
         return samples
 
-    def cut(self, samples: PackedSamples, sigma, transmittance: float, out: PackedSamples,
+    def cut(self, samples: PackedSamples, origins, directions, aabb, density,
+            transmittance: float, rounds: "CutRounds", out: PackedSamples,
             kept_total) -> PackedSamples:
         """The samples of each ray in front of the point where its
         transmittance falls below ``transmittance``, copied and packed into
@@ -197,29 +261,68 @@ class Sampler(Stage):
         would pass slot C keeps those below it, later rays none, and
         ``out.total[0] = min(K, C)`` with K the number kept.
 
-        samples: the marched samples (their total S); sigma: real [>= S],
-        their densities; out: a PackedSamples with packed_info [R, 2] and
-        sources (``out.sources[k]`` receives the marched slot of kept
-        sample k); kept_total: int32 [1], receives K (uncapped). Returns out.
+        The densities come from ``density`` in the rounds of ``rounds``
+        (:class:`CutRounds`): ``density(positions, n, limit, first)`` takes
+        the positions real [NB, 3, 16] of a round's samples (as
+        :meth:`points` makes them), at most n of them, their number the
+        device count ``limit`` (int32 [1]), and returns their densities
+        real [>= n] (a field's ``density``; ``first`` is the round's slot in
+        the field's density-pass outputs). The cut does not depend on the
+        rounds: a sample's density does not depend on its round or slot.
+
+        samples: the marched samples (C' = their capacity, >= S); origins,
+        directions: real [R, 3]; aabb: the field's box (:meth:`points`);
+        out: a PackedSamples with packed_info [R, 2] and sources
+        (``out.sources[k]`` receives the slot of kept sample k among the
+        density pass's outputs, round j's at j * rounds.region + its slot
+        in the round); kept_total: int32 [1], receives K (uncapped).
+        Returns out.
         """
-        self.check_dtype(sigma=sigma, t_starts=samples.t_starts, cut_t_starts=out.t_starts)
+        self.check_dtype(origins=origins, t_starts=samples.t_starts, cut_t_starts=out.t_starts)
         n_rays = samples.packed_info.shape[0]
         if (out.packed_info.shape != (n_rays, 2) or out.sources is None
-                or not 0 < transmittance < 1):
-            raise ValueError(f"cut: need out.packed_info [{n_rays}, 2], out.sources and "
-                             f"0 < transmittance < 1, got {list(out.packed_info.shape)}, "
-                             f"{'no ' if out.sources is None else ''}sources and {transmittance}")
-        capacity = out.t_starts.shape[0]
-        # packed_info: int32 [R, 2]; t_starts, t_ends, sigma: real [>= S] -> cut counts
-        self.rt.launch(self.kernel("cut_counts"), n_rays, LOCAL_SIZE, np.int32(n_rays),
-                       self.dtype.type(-np.log(transmittance)), samples.packed_info,
-                       samples.t_starts, samples.t_ends, sigma, out.packed_info)
+                or not 0 < transmittance < 1 or rounds.n_rays != n_rays):
+            raise ValueError(f"cut: need out.packed_info [{n_rays}, 2], out.sources, rounds for "
+                             f"{n_rays} rays and 0 < transmittance < 1, got "
+                             f"{list(out.packed_info.shape)}, "
+                             f"{'no ' if out.sources is None else ''}sources, rounds for "
+                             f"{rounds.n_rays} and {transmittance}")
+        marched = samples.t_starts.shape[0]
+        if marched > rounds.capacity:
+            raise ValueError(f"cut: {marched} marched slots, rounds for at most "
+                             f"{rounds.capacity}")
+        region = rounds.region
+        centre, scale = box_to_unit_cube(aabb)
+        geometry = (samples.packed_info, samples.t_starts, samples.t_ends, origins, directions,
+                    real3(centre, self.real), real3(scale, self.real))
+        tau_cut = self.dtype.type(-np.log(transmittance))
+        totals = rounds.totals
+        self.rt.clear(totals[0])
+        sigma = rounds.ray_tau  # unread by round 0
+        for j in range(rounds.n_rounds + 2):
+            closing = j == rounds.n_rounds + 1
+            # the last round takes every sample left; the closing call none
+            take = rounds.round_samples if j < rounds.n_rounds else (0 if closing else INT_MAX)
+            size = marched if j >= rounds.n_rounds else min(
+                marched, n_blocks(n_rays * rounds.round_samples) * BLOCK)
+            positions = rounds.positions[:n_blocks(size)]
+            # -> ray_state, ray_tau, round_starts, totals[j], cut counts; positions
+            # real [NB, 3, 16] of round j's samples
+            self.rt.launch(self.kernel("cut_round"), n_rays, LOCAL_SIZE, np.int32(n_rays),
+                           np.int32(j), np.int32(take), tau_cut, *geometry, sigma,
+                           rounds.ray_state, rounds.ray_tau, rounds.round_starts,
+                           totals[j], totals[min(j + 1, len(totals) - 1)], out.packed_info,
+                           positions)
+            if not closing:
+                sigma = density(positions, size, totals[j], j * region)
         self.pack(out.packed_info, kept_total)
         # the kept samples: real [C] t_starts, t_ends; int32 [C] ray_indices, sources;
         # int32 [1] total
         self.rt.launch(self.kernel("cut_samples"), n_rays, LOCAL_SIZE, np.int32(n_rays),
-                       np.int32(capacity), samples.packed_info, samples.t_starts,
-                       samples.t_ends, samples.ray_indices, kept_total, out.packed_info,
+                       np.int32(out.t_starts.shape[0]), np.int32(rounds.n_rounds),
+                       np.int32(rounds.round_samples), np.int32(region),
+                       samples.packed_info, samples.t_starts, samples.t_ends,
+                       samples.ray_indices, kept_total, rounds.round_starts, out.packed_info,
                        out.t_starts, out.t_ends, out.ray_indices, out.sources, out.total)
         return out
 
