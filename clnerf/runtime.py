@@ -424,30 +424,6 @@ class Runtime:
             return cla.Array(self.queue, shape, dtype, data=one)
         return cla.empty(self.queue, shape, dtype)
 
-    def sub_array(self, array: cla.Array, start: int, shape) -> cla.Array:
-        """Elements start .. start + prod(shape) of a contiguous ``array`` as
-        an array of that shape at its own origin (an OpenCL sub-buffer),
-        which kernels take (they refuse offsets); its memory is the
-        array's. The byte offset must be a multiple of the device's
-        CL_DEVICE_MEM_BASE_ADDR_ALIGN (:attr:`sub_buffer_align` bytes)."""
-        shape = (shape,) if np.isscalar(shape) else tuple(shape)
-        origin = array.offset + start * array.dtype.itemsize
-        size = int(np.prod(shape)) * array.dtype.itemsize
-        inside = 0 <= start and start * array.dtype.itemsize + size <= array.nbytes
-        if origin % self.sub_buffer_align or not inside:
-            raise ValueError(f"sub_array: elements {start} .. +{int(np.prod(shape))} of an "
-                             f"array of {array.size} at byte {origin}: need a range inside it "
-                             f"at a multiple of {self.sub_buffer_align} bytes")
-        if not size:
-            return self.empty(shape, array.dtype)
-        return cla.Array(self.queue, shape, array.dtype,
-                         data=array.base_data.get_sub_region(origin, size))
-
-    @functools.cached_property
-    def sub_buffer_align(self) -> int:
-        """The alignment of a sub-buffer's origin, in bytes."""
-        return max(1, self.device.mem_base_addr_align // 8)
-
     def zeros(self, shape, dtype) -> cla.Array:
         return self.clear(self.empty(shape, dtype))
 

@@ -298,17 +298,20 @@ __kernel void hash_encode_backward(int n_samples, const int blocks_per_item,
 }
 
 /* ---- reuse: the features of samples an earlier forward encoded.
- * y[s] = y_from[sources[s]] for the first count[0] samples, 0 for the rest
- * of the n_samples (a cut batch's network pass takes the features its
- * density pass computed over the marched samples, instead of encoding the
- * kept ones again: a copy of L F values instead of 8 L table gathers).
+ * y[s] = y_from[sources[s] - first] for the first count[0] samples whose
+ * source lies in [first, first + n_from), 0 for the samples from count[0]
+ * to n_samples; the others are left as they are (a cut batch's network
+ * pass takes the features its density pass computed in rounds, one part a
+ * round, one launch a part, instead of encoding the kept samples again: a
+ * copy of L F values instead of 8 L table gathers).
  * One work-item per sample, a level-major feature loop: 16 neighbouring
  * work-items write one row of 16 lanes. Global range NB * 16.
- * sources: int32 [>= count[0]] slots of y_from; count: int32 [1];
- * y_from: real [>= max source / 16 + 1, L F, 16]; y: real [NB, L F, 16]. */
+ * sources: int32 [>= count[0]] slots of the density pass; count: int32 [1];
+ * y_from: real [ceil(n_from / 16), L F, 16]; y: real [NB, L F, 16]. */
 __kernel void hash_encode_gather(const int n_samples,
                                  __global const int* restrict sources,
                                  __global const int* restrict count,
+                                 const int first, const int n_from,
                                  __global const real* restrict y_from,
                                  __global real* restrict y)
 {
@@ -316,7 +319,9 @@ __kernel void hash_encode_gather(const int n_samples,
     if (s >= (n_samples + BLOCK - 1) / BLOCK * BLOCK)
         return;
     const bool kept = s < min(count[0], n_samples);
-    const int source = kept ? sources[s] : 0;
+    const int source = kept ? sources[s] - first : 0;
+    if (kept && (source < 0 || source >= n_from))
+        return;  /* another part's */
 #pragma unroll
     for (int f = 0; f < N_OUTPUTS; ++f)
         y[BLOCKED_INDEX(s, f, N_OUTPUTS)] = kept ? y_from[BLOCKED_INDEX(source, f, N_OUTPUTS)]

@@ -525,25 +525,32 @@ __kernel void march_samples(MARCH_ARGS, const int capacity, __global int* packed
  * total], its densities (unread in round 0); ray_state: int32 [R, 2]
  * (consumed, claimed): the samples summed into ray_tau (real [R]) and those
  * given to rounds so far; round_starts: int32 [n_rounds + 1, R], ray r's
- * first slot in each round; round_total: int32 [1], 0 before the round,
- * its samples after; next_total: int32 [1], set to 0 (the next round's);
- * cut_info: int32 [R, 2], count column: the kept count once a ray is
- * closed, -1 while open; positions: real [NB, 3, 16], round's samples. */
+ * first slot in each round; last_total: int32 [1], the last round's
+ * samples (unread in round 0), copied to round_sizes[round - 1] (int32
+ * [n_rounds + 1], for the host); round_total: int32 [1], 0 before the
+ * round, its samples after; next_total: int32 [1], set to 0 (the next
+ * round's); cut_info: int32 [R, 2], count column: the kept count once a
+ * ray is closed, -1 while open; positions: real [NB, 3, 16], the round's
+ * samples. */
 __kernel void cut_round(const int n_rays, const int round, const int round_samples,
                         const real tau_cut, __global const int* packed_info,
                         __global const real* t_starts, __global const real* t_ends,
                         __global const real* origins, __global const real* directions,
                         const real3 centre, const real3 scale, __global const real* sigma,
                         __global int* ray_state, __global real* ray_tau,
-                        __global int* round_starts, __global int* round_total,
+                        __global int* round_starts, __global const int* last_total,
+                        __global int* round_sizes, __global int* round_total,
                         __global int* next_total, __global int* cut_info,
                         __global real* positions)
 {
     const int ray = get_global_id(0);
     if (ray >= n_rays)
         return;
-    if (ray == 0)
+    if (ray == 0) {
         next_total[0] = 0;
+        if (round > 0)
+            round_sizes[round - 1] = last_total[0];
+    }
     const int2 packed = vload2(ray, packed_info);
     int consumed = 0, claimed = 0;
     real tau = 0;

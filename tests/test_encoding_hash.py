@@ -368,6 +368,29 @@ def test_gather_copies_the_source_rows(rt, dtype, rng, name, count_shift):
     np.testing.assert_array_equal(blocked[-1, :, n % 16:], 0)
 
 
+def test_gather_of_parts_takes_each_samples_part_and_leaves_the_others(rt, dtype, rng):
+    """Sources numbered over two parts (slots 0.. and 64..): a gather from
+    the part at first 64 copies the samples whose source lies in it and
+    leaves the others as out held them; both gathers give the rows."""
+    stage = encoder(rt, dtype, MIXED)
+    n, count = 45, 40
+    parts = [rng.normal(size=(64, MIXED.n_outputs)).astype(dtype) for _ in range(2)]
+    sources = rng.integers(0, 128, size=n).astype(np.int32)
+    dev_sources, dev_count = rt.to_device(sources), rt.to_device(np.array([count], np.int32))
+    sentinel = np.full((3, MIXED.n_outputs, 16), 7, dtype)
+    out = rt.to_device(sentinel)
+    stage.gather(rt.to_device(to_blocked(parts[1])), dev_sources, dev_count, n, out=out,
+                 first=64)
+    got = from_blocked(out.get(), n)
+    second = sources[:count] >= 64
+    np.testing.assert_array_equal(got[:count][second], parts[1][sources[:count][second] - 64])
+    np.testing.assert_array_equal(got[:count][~second], 7)  # the other part's: untouched
+    np.testing.assert_array_equal(got[count:], 0)
+    stage.gather(rt.to_device(to_blocked(parts[0])), dev_sources, dev_count, n, out=out)
+    rows = np.concatenate(parts)
+    np.testing.assert_array_equal(from_blocked(out.get(), n)[:count], rows[sources[:count]])
+
+
 def test_gather_of_a_forward_is_the_forward_of_the_gathered_positions(rt, rng):
     """The features gathered from an encoding of marched positions equal,
     bit for bit, those of encoding the gathered positions."""

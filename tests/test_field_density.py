@@ -10,7 +10,6 @@ from clnerf.models.ngp import NGPConfig, NGPField
 from clnerf.models.tiny import TinyConfig, TinyField
 from clnerf.stages.blocked import to_blocked
 from clnerf.stages.field_head import FieldHead
-from clnerf.stages.sampling import REGION_ALIGN
 
 FIELDS = {
     "ngp": lambda rt, dtype: NGPField(rt, dtype, NGPConfig(n_levels=4, log2_table_size=10,
@@ -66,7 +65,7 @@ def test_a_forward_of_kept_samples_is_the_forward_that_encodes_them(rt, dtype, r
     the rest padding without gradient) against a forward that encodes those
     positions itself. The pass is one density() call, or three bounded ones
     (100 samples each in launches of 128, past them garbage positions) that
-    write their features REGION_ALIGN slots apart, as a cut's rounds do."""
+    write their features 128 slots apart, as a cut's rounds do."""
     field = FIELDS[model](rt, dtype)
     marched, n, kept = 300, 96, 77
     x = rng.uniform(-1, 1, size=(marched, 3)).astype(dtype)
@@ -82,7 +81,7 @@ def test_a_forward_of_kept_samples_is_the_forward_that_encodes_them(rt, dtype, r
     drgb[:kept] = rng.normal(size=(kept, 3))
 
     part = marched // parts
-    slots = sources if parts == 1 else sources // part * REGION_ALIGN + sources % part
+    slots = sources if parts == 1 else sources // part * 128 + sources % part
 
     def run(reuse):
         if reuse and parts == 1:
@@ -93,7 +92,7 @@ def test_a_forward_of_kept_samples_is_the_forward_that_encodes_them(rt, dtype, r
                 garbage[:part] = x[j * part:(j + 1) * part]
                 field.density(rt.to_device(to_blocked(garbage)), 128,
                               limit=rt.to_device(np.array([part], np.int32)),
-                              first=j * REGION_ALIGN)
+                              first=j * 128)
         if reuse:
             kept_arg = (rt.to_device(np.concatenate([slots, np.full(n - kept, -5, np.int32)])),
                         rt.to_device(np.array([kept], np.int32)))

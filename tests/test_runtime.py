@@ -148,21 +148,3 @@ def test_a_work_group_larger_than_the_device_allows_is_a_clear_error(rt):
     fresh._group_limits[kernel] = 8  # as on a device that allows this kernel 8
     with pytest.raises(DeviceError, match="scale runs work-groups of 16 work-items.*at most 8"):
         fresh.launch(kernel, 16, 16, x, np.float32(2))
-
-
-def test_a_sub_array_is_the_memory_of_its_range_at_its_own_origin(rt):
-    """Runtime.sub_array: a kernel argument (no offset) whose writes land in
-    the parent's range; a range off the device's alignment or past the
-    parent is refused."""
-    per = rt.sub_buffer_align // 4  # int32s in one alignment unit
-    parent = rt.zeros(4 * per, np.int32)
-    view = rt.sub_array(parent, 2 * per, (per // 2, 2))
-    assert view.offset == 0 and view.shape == (per // 2, 2)
-    view.fill(7)
-    want = np.zeros(4 * per, np.int32)
-    want[2 * per:3 * per] = 7
-    np.testing.assert_array_equal(parent.get(), want)
-    with pytest.raises(ValueError, match=f"multiple of {rt.sub_buffer_align} bytes"):
-        rt.sub_array(parent, 1, 1)
-    with pytest.raises(ValueError, match="inside it"):
-        rt.sub_array(parent, 3 * per, 2 * per)

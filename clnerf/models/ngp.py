@@ -18,15 +18,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import pyopencl as cl
-
 from ..stages.blocked import BLOCK, n_blocks
 from ..stages.encoding_hash import HashEncoding, HashEncodingConfig
 from ..stages.encoding_sh import N_OUTPUTS as SH_FEATURES
 from ..stages.encoding_sh import SphericalHarmonicsEncoding
 from ..stages.field_head import DENSITY_DEFINES, FieldHead
 from ..stages.mlp import MLP, MLPConfig
-from ..stages.sampling import REGION_ALIGN
 from .checks import refuse_invalid
 
 # Training settings (clnerf.run.step.TrainConfig fields) this model learns
@@ -97,10 +94,10 @@ class NGPField:
         self.head = FieldHead(rt, dtype, config.density, config.density_bias)
         self._capacity = -1
         self._limit = None  # the device bound of the last forward (kept count) or None
-        # hash features of the density pass: real [NB', L F, 16], grown on demand,
-        # and views of it from the slots density() calls wrote at
-        self._density_encoded = self.rt.empty((0, n_hash, BLOCK), self.dtype)
-        self._density_views = {}
+        # hash features of the density pass, a part for each slot a density() call
+        # wrote from (its first): real [NB', L F, 16] each, grown on demand
+        self._density_parts = {}
+        self._pass = []  # the firsts of the current pass (since the last first 0)
 
     def _grow(self, n: int):
         """Encoding, head and gradient buffers for at least n samples."""
@@ -144,8 +141,10 @@ class NGPField:
             encoded = self.encoding.forward(positions, self.table, n, out=self._encoded[:nb])
             self._limit = None
         else:
-            encoded = self.encoding.gather(self._density_encoded, *kept, n,
-                                           out=self._encoded[:nb])
+            encoded = self._encoded[:nb]
+            for first in self._pass:
+                self.encoding.gather(self._density_parts[first], *kept, n, out=encoded,
+                                     first=first)
             self._limit = kept[1]
         limit = self._limit
         self._geo = self.density_net.forward(encoded, n, limit=limit)
@@ -164,9 +163,9 @@ class NGPField:
             limit: int32 [1] device bound on n, or None (a cut's round:
                 the samples past it are neither read nor written).
             first: the slot of the density pass's hash features these
-                samples' go to (0, or a multiple of REGION_ALIGN: a cut's
-                rounds, clnerf.stages.sampling.CutRounds), for a forward of
-                some of them (see ``kept``); the other slots keep theirs.
+                samples' go to (0 starts a pass; a cut's rounds follow with
+                theirs, clnerf.stages.sampling.CutRounds), for a forward of
+                some of them (see ``kept``).
         Returns:
             sigma real [n], owned by the field (overwrites what the last
             forward saved for its backward and the last density call's).
@@ -179,30 +178,17 @@ class NGPField:
         return self.head.forward_density(raw, n, self._sigma[:n], limit=limit)
 
     def _density_features(self, first: int, nb: int):
-        """Blocks first / 16 .. first / 16 + nb of the density pass's hash
-        features, real [nb, L F, 16]: a sub-buffer view from slot ``first``
-        on (grown, keeping what it holds, when too small)."""
-        features = self._density_encoded
-        end = first // BLOCK + nb
-        if features.shape[0] < end:
-            grown = self.rt.empty((max(end, 2 * features.shape[0]), *features.shape[1:]),
-                                  self.dtype)
-            if features.size:
-                cl.enqueue_copy(self.rt.queue, grown.base_data, features.base_data,
-                                byte_count=features.nbytes)
-            self._density_encoded, self._density_views = grown, {}
-            features = grown
+        """The part of the density pass's hash features from slot ``first``
+        on, nb blocks, real [nb, L F, 16]; first 0 starts a new pass."""
         if first == 0:
-            return features[:nb]
-        if first % REGION_ALIGN:
-            raise ValueError(f"ngp density: first must be a multiple of {REGION_ALIGN}, "
-                             f"got {first}")
-        view = self._density_views.get(first)
-        if view is None:
-            rows = features.shape[0] - first // BLOCK
-            view = self._density_views[first] = self.rt.sub_array(
-                features, first * features.shape[1], (rows, *features.shape[1:]))
-        return view[:nb]
+            self._pass = []
+        if first not in self._pass:
+            self._pass.append(first)
+        part = self._density_parts.get(first)
+        if part is None or part.shape[0] < nb:
+            part = self._density_parts[first] = self.rt.empty(
+                (nb, self.density_net.config.n_in, BLOCK), self.dtype)
+        return part[:nb]
 
     def backward(self, dsigma, drgb, n: int):
         """Parameter gradients from dsigma real [n] and drgb real [n, 3] of the

@@ -225,16 +225,18 @@ class HashEncoding(Stage):
                        np.int32(n_samples), self.bound(limit), x, table, y)
         return y
 
-    def gather(self, y_from, sources, count, n_samples: int, out=None):
+    def gather(self, y_from, sources, count, n_samples: int, out=None, first: int = 0):
         """Features that :meth:`forward` computed already, rearranged:
-        ``y[s] = y_from[sources[s]]`` for ``s < count[0]``, 0 for the other
-        slots up to n_samples (the network pass of a cut batch takes its
-        density pass's features: ~2 ms where encoding 65k samples again
-        takes ~16 ms at 800x800 on two cores).
+        ``y[s] = y_from[sources[s] - first]`` for ``s < count[0]`` whose
+        source lies in the M slots of y_from from ``first`` on, 0 for the
+        slots from count[0] up to n_samples; the other samples keep what
+        ``out`` holds (the network pass of a cut batch takes its density
+        pass's features, one call for each round's part: ~2 ms where
+        encoding 65k samples again takes ~16 ms at 800x800 on two cores).
 
-        y_from: real [NB', L F, 16]; sources: int32 [>= n_samples], slots of
-        y_from (read below count[0] only); count: int32 [1] (on the device).
-        Returns y: real [NB, L F, 16].
+        y_from: real [ceil(M / 16), L F, 16]; sources: int32 [>= n_samples],
+        slots of the density pass (read below count[0] only); count: int32
+        [1] (on the device). Returns y: real [NB, L F, 16].
         """
         blocks = n_blocks(n_samples)
         self.check_dtype(y_from=y_from)
@@ -245,7 +247,8 @@ class HashEncoding(Stage):
         # y: real [NB, L F, 16]
         y = output(self.rt, out, (blocks, self.config.n_outputs, BLOCK), self.dtype, "y")
         self.rt.launch(self._gather_kernel, blocks * BLOCK, GATHER_LOCAL, np.int32(n_samples),
-                       sources, count, y_from, y)
+                       sources, count, np.int32(first), np.int32(y_from.shape[0] * BLOCK),
+                       y_from, y)
         return y
 
     def backward(self, x, dy, n_samples: int, out=None, limit=None):

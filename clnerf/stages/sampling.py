@@ -64,7 +64,6 @@ class PackedSamples:
 
 
 INT_MAX = np.iinfo(np.int32).max
-REGION_ALIGN = 1024  # a density pass's rounds start at multiples of this many slots
 
 
 @dataclass
@@ -75,10 +74,7 @@ class CutRounds:
     density pass over every marched sample).
 
     The density pass's outputs (a field's hash features, kept for the
-    network pass) hold round j from slot j * :meth:`region` on: rounds
-    start at multiples of REGION_ALIGN slots, so that each is a sub-buffer
-    at an origin every OpenCL device accepts (CL_DEVICE_MEM_BASE_ADDR_ALIGN,
-    e.g. 1024 bits on PoCL, 4096 on NVIDIA's driver).
+    network pass) number round j's samples from slot j * :attr:`region` on.
     """
 
     n_rounds: int
@@ -86,8 +82,9 @@ class CutRounds:
     ray_state: cla.Array     # int32 [R, 2]: (consumed, claimed) samples of each ray
     ray_tau: cla.Array       # real [R]: optical depth of the consumed samples
     round_starts: cla.Array  # int32 [n_rounds + 1, R]: each ray's first slot in a round
-    counts: cla.Array        # int32 [(n_rounds + 2) * stride]: the rounds' sizes, and
-    totals: list             # views of them (n_rounds + 2 of int32 [1]) for the launches
+    totals: list             # n_rounds + 2 of int32 [1]: each round's samples (the bound
+    # of its density launches), the last one the closing call's (unused)
+    counts: cla.Array        # int32 [n_rounds + 1]: the rounds' sizes, for the host
     positions: cla.Array     # real [NB, 3, 16]: a round's sample positions (C slots)
 
     @classmethod
@@ -98,18 +95,20 @@ class CutRounds:
         if n_rounds < 0 or round_samples < 1:
             raise ValueError(f"cut rounds: need n_rounds >= 0 and round_samples >= 1, got "
                              f"{n_rounds} and {round_samples}")
-        stride = max(1, rt.sub_buffer_align // 4)  # int32s between two rounds' totals
-        counts = rt.zeros((n_rounds + 2) * stride, np.int32)
         return cls(n_rounds, round_samples, rt.empty((n_rays, 2), np.int32),
                    rt.empty(n_rays, dtype), rt.empty((n_rounds + 1, n_rays), np.int32),
-                   counts, [rt.sub_array(counts, j * stride, 1) for j in range(n_rounds + 2)],
-                   rt.empty((n_blocks(capacity), 3, BLOCK), dtype))
+                   [rt.empty(1, np.int32) for _ in range(n_rounds + 2)],
+                   rt.empty(n_rounds + 1, np.int32),
+                   # zeros first: the lanes of a round's last block past its samples
+                   # hold zeros or an earlier round's positions (the encoding reads
+                   # them and masks their features)
+                   rt.zeros((n_blocks(capacity), 3, BLOCK), dtype))
 
-    def evaluated(self, counts: np.ndarray) -> int:
+    @staticmethod
+    def evaluated(counts: np.ndarray) -> int:
         """The samples whose densities the last cut evaluated, from a host
         copy of :attr:`counts`."""
-        stride = counts.size // len(self.totals)
-        return int(counts[:-stride:stride].sum())
+        return int(counts.sum())
 
     @property
     def n_rays(self) -> int:
@@ -121,9 +120,9 @@ class CutRounds:
 
     @property
     def region(self) -> int:
-        """Slots between two rounds' first outputs in the density pass: the
-        capacity rounded up to a multiple of REGION_ALIGN."""
-        return -(-self.capacity // REGION_ALIGN) * REGION_ALIGN
+        """Slots between two rounds' first outputs in the density pass (the
+        capacity: no round has more samples)."""
+        return self.capacity
 
 
 class Sampler(Stage):
@@ -306,13 +305,13 @@ class Sampler(Stage):
             size = marched if j >= rounds.n_rounds else min(
                 marched, n_blocks(n_rays * rounds.round_samples) * BLOCK)
             positions = rounds.positions[:n_blocks(size)]
-            # -> ray_state, ray_tau, round_starts, totals[j], cut counts; positions
-            # real [NB, 3, 16] of round j's samples
+            # -> ray_state, ray_tau, round_starts, counts[j - 1], totals[j], cut
+            # counts; positions real [NB, 3, 16] of round j's samples
             self.rt.launch(self.kernel("cut_round"), n_rays, LOCAL_SIZE, np.int32(n_rays),
                            np.int32(j), np.int32(take), tau_cut, *geometry, sigma,
                            rounds.ray_state, rounds.ray_tau, rounds.round_starts,
-                           totals[j], totals[min(j + 1, len(totals) - 1)], out.packed_info,
-                           positions)
+                           totals[max(j - 1, 0)], rounds.counts, totals[j],
+                           totals[min(j + 1, len(totals) - 1)], out.packed_info, positions)
             if not closing:
                 sigma = density(positions, size, totals[j], j * region)
         self.pack(out.packed_info, kept_total)
