@@ -266,8 +266,10 @@ class Sampler(Stage):
         :meth:`points` makes them), at most n of them, their number the
         device count ``limit`` (int32 [1]), and returns their densities
         real [>= n] (a field's ``density``; ``first`` is the round's slot in
-        the field's density-pass outputs). The cut does not depend on the
-        rounds: a sample's density does not depend on its round or slot.
+        the field's density-pass outputs; it may return one buffer every
+        round: the next round's kernel reads it before the next call is
+        enqueued). The cut does not depend on the rounds: a sample's density
+        does not depend on its round or slot.
 
         samples: the marched samples (C' = their capacity, >= S); origins,
         directions: real [R, 3]; aabb: the field's box (:meth:`points`);
