@@ -39,8 +39,9 @@ from ..stages.sampling import CutRounds, PackedSamples, Sampler
 
 GROW_AT = 0.75  # a marched batch filling more of its sample slots doubles the next ones
 # A cut's density pass (Renderer.cut_behind): rounds of the next 16 samples of the rays
-# still open, three before one of all the rest (lego 800x800: 0.61 of the marched samples
-# evaluated instead of all, the kept ones 0.42; README, "The density pass in rounds")
+# still open, three before one of all the rest (lego 800x800 after 1000 steps: 0.55 of the
+# marched samples evaluated instead of all, the kept ones 0.41; README, "The density pass
+# in rounds")
 CUT_ROUNDS, CUT_ROUND_SAMPLES = 3, 16
 
 
