@@ -298,32 +298,76 @@ __kernel void hash_encode_backward(int n_samples, const int blocks_per_item,
 }
 
 /* ---- reuse: the features of samples an earlier forward encoded.
- * y[s] = y_from[sources[s] - first] for the first count[0] samples whose
- * source lies in [first, first + n_from), 0 for the samples from count[0]
- * to n_samples; the others are left as they are (a cut batch's network
- * pass takes the features its density pass computed in rounds, one part a
- * round, one launch a part, instead of encoding the kept samples again: a
- * copy of L F values instead of 8 L table gathers).
- * One work-item per sample, a level-major feature loop: 16 neighbouring
- * work-items write one row of 16 lanes. Global range NB * 16.
+ * For s < count[0]: y[s] = part_j[sources[s] - first_j] for the part j
+ * with first_j <= sources[s] < first_j + n_from_j, and y[s] as it was if no
+ * part of this launch holds sources[s]; 0 for s from count[0] to n_samples.
+ * A cut batch's network pass takes the features its density pass computed
+ * in rounds, one part a round, instead of encoding the kept samples again:
+ * a copy of L F values instead of 8 L table gathers. Up to GATHER_PARTS
+ * parts a launch (unused ones have n_from 0); the host launches again for
+ * more.
+ * One work-item per block of 16 samples: each lane finds its part and its
+ * source's element once, then every feature row of the block is read from
+ * the lanes' sources and written as one real16 (53k samples from four
+ * parts, alone on two cores: 1.5 ms; one launch per part, each over every
+ * sample, as before, took 3.6).
  * sources: int32 [>= count[0]] slots of the density pass; count: int32 [1];
- * y_from: real [ceil(n_from / 16), L F, 16]; y: real [NB, L F, 16]. */
+ * firsts, n_froms: the parts' first slots and sizes; part_j: real
+ * [ceil(n_from_j / 16), L F, 16]; y: real [NB, L F, 16]. */
+#define GATHER_PARTS 4
+
 __kernel void hash_encode_gather(const int n_samples,
                                  __global const int* restrict sources,
                                  __global const int* restrict count,
-                                 const int first, const int n_from,
-                                 __global const real* restrict y_from,
-                                 __global real* restrict y)
+                                 const int4 firsts, const int4 n_froms,
+                                 __global const real* restrict part_0,
+                                 __global const real* restrict part_1,
+                                 __global const real* restrict part_2,
+                                 __global const real* restrict part_3,
+                                 __global real16* restrict y)
 {
-    const int s = get_global_id(0);
-    if (s >= (n_samples + BLOCK - 1) / BLOCK * BLOCK)
+    const int block = get_global_id(0);
+    if (block * BLOCK >= n_samples)
         return;
-    const bool kept = s < min(count[0], n_samples);
-    const int source = kept ? sources[s] - first : 0;
-    if (kept && (source < 0 || source >= n_from))
-        return;  /* another part's */
+    const int n_kept = min(count[0], n_samples);
+    __global const real* const parts[GATHER_PARTS] = {part_0, part_1, part_2, part_3};
+    const int first[GATHER_PARTS] = {firsts.s0, firsts.s1, firsts.s2, firsts.s3};
+    const int n_from[GATHER_PARTS] = {n_froms.s0, n_froms.s1, n_froms.s2, n_froms.s3};
+    /* lane l reads from[l] + f BLOCK for feature f; 0 keeps y's value */
+    __global const real* from[BLOCK];
+    bool zero[BLOCK], keeps = false;
+    for (int lane = 0; lane < BLOCK; ++lane) {
+        const int s = block * BLOCK + lane;
+        from[lane] = 0;
+        zero[lane] = s >= n_kept;
+        if (zero[lane])
+            continue;
+        const int slot = sources[s];
+        for (int j = 0; j < GATHER_PARTS; ++j) {
+            const int source = slot - first[j];
+            if (source >= 0 && source < n_from[j])
+                from[lane] = parts[j] + BLOCKED_INDEX(source, 0, N_OUTPUTS);
+        }
+        keeps |= from[lane] == 0;
+    }
+    real16 rows[N_OUTPUTS];
 #pragma unroll
     for (int f = 0; f < N_OUTPUTS; ++f)
-        y[BLOCKED_INDEX(s, f, N_OUTPUTS)] = kept ? y_from[BLOCKED_INDEX(source, f, N_OUTPUTS)]
-                                                 : (real)0;
+        rows[f] = keeps ? y[block * N_OUTPUTS + f] : (real16)0;
+    for (int lane = 0; lane < BLOCK; ++lane) {
+        __global const real* const lane_from = from[lane];
+        real* const lanes = (real*)rows + lane;
+        if (lane_from) {
+#pragma unroll
+            for (int f = 0; f < N_OUTPUTS; ++f)
+                lanes[f * BLOCK] = lane_from[f * BLOCK];
+        } else if (zero[lane]) {
+#pragma unroll
+            for (int f = 0; f < N_OUTPUTS; ++f)
+                lanes[f * BLOCK] = 0;
+        }
+    }
+#pragma unroll
+    for (int f = 0; f < N_OUTPUTS; ++f)
+        y[block * N_OUTPUTS + f] = rows[f];
 }

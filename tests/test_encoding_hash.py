@@ -32,7 +32,7 @@ from mutation import mutated_source
 
 from clnerf.oracle import ops
 from clnerf.oracle import reference as ref
-from clnerf.stages.blocked import from_blocked, to_blocked
+from clnerf.stages.blocked import from_blocked, n_blocks, to_blocked
 from clnerf.stages.encoding_hash import (
     HashEncoding,
     HashEncodingConfig,
@@ -344,7 +344,8 @@ def test_portable_gather_agrees_with_the_cpu_one(rt, rng):
 
 def gathered(rt, stage, y_from, sources, count, n):
     """stage.gather on host arrays: y_from [M, L F] rows, sources int [>= n]."""
-    y = stage.gather(rt.to_device(to_blocked(y_from)), rt.to_device(sources.astype(np.int32)),
+    y = stage.gather([(0, rt.to_device(to_blocked(y_from)))],
+                     rt.to_device(sources.astype(np.int32)),
                      rt.to_device(np.array([count], np.int32)), n)
     return from_blocked(y.get(), n), y.get()
 
@@ -368,26 +369,34 @@ def test_gather_copies_the_source_rows(rt, dtype, rng, name, count_shift):
     np.testing.assert_array_equal(blocked[-1, :, n % 16:], 0)
 
 
-def test_gather_of_parts_takes_each_samples_part_and_leaves_the_others(rt, dtype, rng):
-    """Sources numbered over two parts (slots 0.. and 64..): a gather from
-    the part at first 64 copies the samples whose source lies in it and
-    leaves the others as out held them; both gathers give the rows."""
+@pytest.mark.parametrize("n_parts", [2, 4, 5, 9])  # one launch reads up to 4
+def test_gather_of_parts_takes_each_samples_part_and_leaves_the_others(rt, dtype, rng,
+                                                                       n_parts):
+    """Sources numbered over parts of 64 slots each, the parts at firsts
+    0, 64, ...: a gather from some of the parts copies the samples whose
+    source lies in one of them and leaves the others as out held them; a
+    gather from the rest then completes the rows."""
     stage = encoder(rt, dtype, MIXED)
-    n, count = 45, 40
-    parts = [rng.normal(size=(64, MIXED.n_outputs)).astype(dtype) for _ in range(2)]
-    sources = rng.integers(0, 128, size=n).astype(np.int32)
+    n, count = 77, 70
+    parts = [rng.normal(size=(64, MIXED.n_outputs)).astype(dtype) for _ in range(n_parts)]
+    device_parts = [(64 * j, rt.to_device(to_blocked(part))) for j, part in enumerate(parts)]
+    sources = rng.integers(0, 64 * n_parts, size=n).astype(np.int32)
     dev_sources, dev_count = rt.to_device(sources), rt.to_device(np.array([count], np.int32))
-    sentinel = np.full((3, MIXED.n_outputs, 16), 7, dtype)
+    sentinel = np.full((n_blocks(n), MIXED.n_outputs, 16), 7, dtype)
     out = rt.to_device(sentinel)
-    stage.gather(rt.to_device(to_blocked(parts[1])), dev_sources, dev_count, n, out=out,
-                 first=64)
+    chosen = [j for j in range(n_parts) if j % 3 != 1]  # in order, and a gap
+    stage.gather([device_parts[j] for j in reversed(chosen)], dev_sources, dev_count, n,
+                 out=out)
     got = from_blocked(out.get(), n)
-    second = sources[:count] >= 64
-    np.testing.assert_array_equal(got[:count][second], parts[1][sources[:count][second] - 64])
-    np.testing.assert_array_equal(got[:count][~second], 7)  # the other part's: untouched
-    np.testing.assert_array_equal(got[count:], 0)
-    stage.gather(rt.to_device(to_blocked(parts[0])), dev_sources, dev_count, n, out=out)
+    mine = np.isin(sources[:count] // 64, chosen)
     rows = np.concatenate(parts)
+    assert 0 < mine.sum() < count
+    np.testing.assert_array_equal(got[:count][mine], rows[sources[:count][mine]])
+    np.testing.assert_array_equal(got[:count][~mine], 7)  # the other parts': untouched
+    np.testing.assert_array_equal(got[count:], 0)
+    np.testing.assert_array_equal(out.get()[-1, :, n % 16:], 0)
+    stage.gather([device_parts[j] for j in range(n_parts) if j not in chosen], dev_sources,
+                 dev_count, n, out=out)
     np.testing.assert_array_equal(from_blocked(out.get(), n)[:count], rows[sources[:count]])
 
 
@@ -399,7 +408,7 @@ def test_gather_of_a_forward_is_the_forward_of_the_gathered_positions(rt, rng):
     table = random_table(MIXED, np.float32, rng)
     _, y_from = forward(rt, stage, x, table)
     sources = np.sort(rng.choice(200, size=77, replace=False))
-    got = stage.gather(rt.to_device(y_from), rt.to_device(sources.astype(np.int32)),
+    got = stage.gather([(0, rt.to_device(y_from))], rt.to_device(sources.astype(np.int32)),
                        rt.to_device(np.array([77], np.int32)), 77).get()
     np.testing.assert_array_equal(from_blocked(got, 77), forward(rt, stage, x[sources], table)[0])
 
@@ -409,12 +418,12 @@ def test_gather_refuses_bad_arguments(rt):
     y_from = rt.zeros((2, MIXED.n_outputs, 16), np.float32)
     count = rt.zeros(1, np.int32)
     with pytest.raises(ValueError, match="sources"):
-        stage.gather(y_from, rt.zeros(10, np.int32), count, 20)
+        stage.gather([(0, y_from)], rt.zeros(10, np.int32), count, 20)
     with pytest.raises(ValueError, match="int32"):
-        stage.gather(y_from, rt.zeros(20, np.int64), count, 20)
+        stage.gather([(0, y_from)], rt.zeros(20, np.int64), count, 20)
     with pytest.raises(TypeError, match="y_from"):
-        stage.gather(rt.zeros((2, MIXED.n_outputs, 16), np.float64), rt.zeros(20, np.int32),
-                     count, 20)
+        stage.gather([(0, rt.zeros((2, MIXED.n_outputs, 16), np.float64))],
+                     rt.zeros(20, np.int32), count, 20)
 
 
 # -- mutations -----------------------------------------------------------------------------

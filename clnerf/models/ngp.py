@@ -142,9 +142,8 @@ class NGPField:
             self._limit = None
         else:
             encoded = self._encoded[:nb]
-            for first in self._pass:
-                self.encoding.gather(self._density_parts[first], *kept, n, out=encoded,
-                                     first=first)
+            parts = [(first, self._density_parts[first]) for first in self._pass]
+            self.encoding.gather(parts, *kept, n, out=encoded)
             self._limit = kept[1]
         limit = self._limit
         self._geo = self.density_net.forward(encoded, n, limit=limit)

@@ -53,6 +53,7 @@ import math
 
 import numpy as np
 import pyopencl as cl
+import pyopencl.cltypes as cltypes
 
 from .blocked import BLOCK, n_blocks
 from .buffers import output
@@ -61,7 +62,9 @@ from .stage import Stage
 FORWARD_LOCAL = (16, 1)  # (sample blocks, levels) per work-group; fixed: no recompiles
 ATOMIC_LOCAL = (16, 1)   # work-items per group of the atomic backward
 SERIAL_LOCAL = (1, 1)    # one work-item per level: the serial backward
-GATHER_LOCAL = 64        # samples per work-group of the gather; fixed: no recompiles
+GATHER_LOCAL = 4        # sample blocks per work-group of the gather (16: 2x slower on
+                        # PoCL, 3.0 against 1.5 ms); fixed: no recompiles
+GATHER_PARTS = 4         # parts a gather launch reads (kernels/encoding_hash.cl)
 ACCUMULATE_MODES = ("auto", "serial", "atomic")
 INIT_SCALE = 1e-4        # table entries start U(-1e-4, 1e-4) (the paper's choice)
 MAX_LOG2_TABLE_SIZE = 24
@@ -225,30 +228,40 @@ class HashEncoding(Stage):
                        np.int32(n_samples), self.bound(limit), x, table, y)
         return y
 
-    def gather(self, y_from, sources, count, n_samples: int, out=None, first: int = 0):
+    def gather(self, parts, sources, count, n_samples: int, out=None):
         """Features that :meth:`forward` computed already, rearranged:
-        ``y[s] = y_from[sources[s] - first]`` for ``s < count[0]`` whose
-        source lies in the M slots of y_from from ``first`` on, 0 for the
-        slots from count[0] up to n_samples; the other samples keep what
-        ``out`` holds (the network pass of a cut batch takes its density
-        pass's features, one call for each round's part: ~2 ms where
-        encoding 65k samples again takes ~16 ms at 800x800 on two cores).
+        ``y[s] = y_from[sources[s] - first]`` for each ``s < count[0]``, from
+        the part ``(first, y_from)`` whose M slots from ``first`` on hold
+        ``sources[s]``; 0 for the slots from count[0] up to n_samples;
+        samples no part holds keep what ``out`` holds (the network pass of
+        a cut batch takes its density pass's features, a part for each
+        round: ~1 ms where encoding 65k samples again takes ~16 ms at
+        800x800 on two cores).
 
-        y_from: real [ceil(M / 16), L F, 16]; sources: int32 [>= n_samples],
-        slots of the density pass (read below count[0] only); count: int32
-        [1] (on the device). Returns y: real [NB, L F, 16].
+        parts: [(first, y_from real [ceil(M / 16), L F, 16])], their slot
+        ranges disjoint; sources: int32 [>= n_samples], slots of the
+        density pass (read below count[0] only); count: int32 [1] (on the
+        device). Returns y: real [NB, L F, 16].
         """
         blocks = n_blocks(n_samples)
-        self.check_dtype(y_from=y_from)
+        for _, y_from in parts:
+            self.check_dtype(y_from=y_from)
         if sources.dtype != np.int32 or count.dtype != np.int32 or sources.shape[0] < n_samples:
             raise ValueError(f"hash encoding gather: need int32 sources [>= {n_samples}] and "
                              f"count [1], got {sources.dtype} {list(sources.shape)} and "
                              f"{count.dtype}")
         # y: real [NB, L F, 16]
         y = output(self.rt, out, (blocks, self.config.n_outputs, BLOCK), self.dtype, "y")
-        self.rt.launch(self._gather_kernel, blocks * BLOCK, GATHER_LOCAL, np.int32(n_samples),
-                       sources, count, np.int32(first), np.int32(y_from.shape[0] * BLOCK),
-                       y_from, y)
+        for group in range(0, max(len(parts), 1), GATHER_PARTS):
+            chosen = list(parts[group:group + GATHER_PARTS])
+            firsts = [first for first, _ in chosen] + [0] * (GATHER_PARTS - len(chosen))
+            sizes = ([y_from.shape[0] * BLOCK for _, y_from in chosen]
+                     + [0] * (GATHER_PARTS - len(chosen)))
+            buffers = [y_from for _, y_from in chosen] or [y]
+            buffers += [buffers[0]] * (GATHER_PARTS - len(buffers))  # unused: size 0
+            self.rt.launch(self._gather_kernel, blocks, GATHER_LOCAL, np.int32(n_samples),
+                           sources, count, cltypes.make_int4(*firsts),
+                           cltypes.make_int4(*sizes), *buffers, y)
         return y
 
     def backward(self, x, dy, n_samples: int, out=None, limit=None):
