@@ -134,7 +134,9 @@ inline uint philox_below(uint2 bits, uint n)
  * uint bitfield of ceil(G^3 / 32) words (bits past G^3 are 0). A coarse level
  * of B^3 blocks, B = ceil(G / OCCUPANCY_BLOCK), is laid out the same way: cell
  * (i, j, k) lies in block (i, j, k) / OCCUPANCY_BLOCK, occupied iff any of its
- * cells is. */
+ * cells is. The occupied box, int32 [6] = (first i, j, k; end i, j, k), is
+ * the smallest box of cells [first, end) that holds every occupied cell
+ * (first = G, end = 0 when none is). */
 #define OCCUPANCY_BLOCK 8 /* cells along each side of a coarse block */
 
 inline uint occupancy_cell_index(int3 cell, int resolution)

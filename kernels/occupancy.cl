@@ -12,7 +12,8 @@
  *   occupancy_partial_sums  per work-group sums of the densities;
  *   occupancy_threshold     threshold = min(mean density, density_threshold);
  *   occupancy_bitfield      bit c = density_c > threshold;
- *   occupancy_blocks        the coarse level: bit b = any bit of block b.
+ *   occupancy_blocks        the coarse level: bit b = any bit of block b;
+ *   occupancy_box           the box of the occupied cells (common.h).
  * The reductions run with local size REDUCE_GROUP (a build define).
  *
  * Cell c of update u (the grid's u-th, from 0) draws Philox4x32-10 keyed by
@@ -202,4 +203,39 @@ __kernel void occupancy_blocks(const int n_words, const int resolution,
         word |= (uint)any << b;
     }
     blocks[w] = word;
+}
+
+/* The occupied box (common.h): one work-group of REDUCE_GROUP work-items,
+ * each taking the words w = lid, lid + REDUCE_GROUP, ... and the cells of
+ * their set bits, folded with local atomic min / max (the marcher clips its
+ * rays to the box, sampling.cl). bitfield: uint [n_words = ceil(G^3 / 32)];
+ * box: int32 [6]. */
+__kernel void occupancy_box(const int n_words, const int resolution,
+                            __global const uint* bitfield, __global int* box)
+{
+    __local int folded[6];
+    const int lid = get_local_id(0);
+    if (lid < 6)
+        folded[lid] = lid < 3 ? resolution : 0;
+    barrier(CLK_LOCAL_MEM_FENCE);
+    int3 first = (int3)(resolution), end = (int3)(0);
+    for (int w = lid; w < n_words; w += REDUCE_GROUP) {
+        const uint word = bitfield[w];
+        for (int b = 0; word != 0 && b < 32; ++b) {
+            if ((word >> b) & 1u) {
+                const int3 cell = cell_coords(32 * w + b, resolution);
+                first = min(first, cell);
+                end = max(end, cell + 1);
+            }
+        }
+    }
+    atomic_min(&folded[0], first.x);
+    atomic_min(&folded[1], first.y);
+    atomic_min(&folded[2], first.z);
+    atomic_max(&folded[3], end.x);
+    atomic_max(&folded[4], end.y);
+    atomic_max(&folded[5], end.z);
+    barrier(CLK_LOCAL_MEM_FENCE);
+    if (lid < 6)
+        box[lid] = folded[lid];
 }

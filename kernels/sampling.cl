@@ -250,7 +250,13 @@ __kernel void sample_points(const int n_padded, __global const int* total,
  * empty block the march jumps (a DDA step) towards the first candidate whose
  * midpoint lies past the block's exit t_exit, less one step of margin, so
  * that no rounding in t_exit can skip a candidate the cell test would keep:
- * the kept samples are exactly those of testing every k.
+ * the kept samples are exactly those of testing every k. Before and after
+ * the grid's occupied box the march does not test at all: it starts at the
+ * last candidate whose midpoint lies a half step or more before the ray
+ * enters the box and stops at the first one that ends a step or more after
+ * it leaves (occupied_span): candidates between t_near and the box or between
+ * the box and t_far are empty, the same exact samples for less work (at lego
+ * 100x100 the counting march took 1.6 instead of 2.4 ms a step).
  *
  * With SCENE_CONTRACTION the grid covers field coordinates (all of space,
  * see field_coordinates) and the steps grow beyond the foreground
@@ -315,6 +321,49 @@ inline void keep_sample(int index, real t_start, real t_end, const bool write, i
     }
 }
 
+/* Narrows [*t_in, *t_out] to where o + t d lies between lo and hi along one
+ * axis: inv_d = 1 / d (d != 0); lo and hi may be infinite. With d = 0 the
+ * span stays if o lies in [lo, hi] and empties otherwise (no 0 * inf). */
+inline void clip_slab(real o, real d, real inv_d, real lo, real hi, real* t_in, real* t_out)
+{
+    if (d == 0) {
+        if (!(lo <= o && o <= hi))
+            *t_out = -INFINITY;
+        return;
+    }
+    const real ta = (lo - o) * inv_d, tb = (hi - o) * inv_d;
+    *t_in = fmax(*t_in, fmin(ta, tb));
+    *t_out = fmin(*t_out, fmax(ta, tb));
+}
+
+/* The span (t_in, t_out) of the ray inside the world box of the occupied
+ * cells box = (first i, j, k; end i, j, k) (common.h): from box_min + first
+ * / cells_per_unit to box_min + end / cells_per_unit, per axis, except that a
+ * box that reaches a side of the grid reaches on to infinity there (the cell
+ * lookup clamps points beyond the grid into its side cells). The midpoint of
+ * every candidate in an occupied cell lies in it; t_in > t_out (or NaN) when
+ * the ray misses it, or no cell is occupied. The box is widened by
+ * OCCUPIED_BOX_MARGIN cells on each side, far more than the rounding of a
+ * midpoint's cell (a ray almost parallel to a face stays within rounding of
+ * it over a long span of t). */
+#define OCCUPIED_BOX_MARGIN ((real)0.0625)
+inline real2 occupied_span(const Ray* ray, const March* m, __global const int* box)
+{
+    const real3 first = (real3)((real)box[0], (real)box[1], (real)box[2]);
+    const real3 end = (real3)((real)box[3], (real)box[4], (real)box[5]);
+    const real3 lo = m->box_min + (first - OCCUPIED_BOX_MARGIN) / m->cells_per_unit;
+    const real3 hi = m->box_min + (end + OCCUPIED_BOX_MARGIN) / m->cells_per_unit;
+    const real g = (real)m->resolution;
+    real t_in = -INFINITY, t_out = INFINITY;
+    clip_slab(ray->o.x, ray->d.x, ray->inv_d.x, first.x > 0 ? lo.x : -INFINITY,
+              end.x < g ? hi.x : INFINITY, &t_in, &t_out);
+    clip_slab(ray->o.y, ray->d.y, ray->inv_d.y, first.y > 0 ? lo.y : -INFINITY,
+              end.y < g ? hi.y : INFINITY, &t_in, &t_out);
+    clip_slab(ray->o.z, ray->d.z, ray->inv_d.z, first.z > 0 ? lo.z : -INFINITY,
+              end.z < g ? hi.z : INFINITY, &t_in, &t_out);
+    return (real2)(t_in, t_out);
+}
+
 #ifdef SCENE_CONTRACTION
 /* The step of a candidate starting at scene point y (the foreground box at
  * [-1, 1]^3): `step` inside the foreground, and beyond it n^2 far_step,
@@ -338,7 +387,8 @@ inline real contracted_step(real3 y, const March* m)
  * Bounded: candidate k is [t0 + k step, t0 + (k + 1) step], kept when the
  * grid cell of its midpoint is occupied; empty coarse blocks are jumped
  * (see above), and a candidate in the empty block just jumped from (the
- * margin) steps on without a new jump.
+ * margin) steps on without a new jump; only the candidates from a step
+ * before the occupied box's span to a step after it are tested.
  *
  * Contracted: candidate k + 1 starts where candidate k ends, t_(k+1) = t_k +
  * contracted_step(y(t_k)), from t_0 = t0, and is kept when the grid cell of
@@ -349,7 +399,8 @@ inline real contracted_step(real3 y, const March* m)
  * end by t_far. */
 inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kept,
                      const March* m, __global const uint* cells,
-                     __global const uint* blocks, const bool write, int start,
+                     __global const uint* blocks, __global const int* occupied_box,
+                     const bool write, int start,
                      __global real* t_starts, __global real* t_ends,
                      __global int* ray_indices)
 {
@@ -370,11 +421,18 @@ inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kep
         t_start = t_end;
     }
 #else
+    /* Candidate k ends at t0 + (k + 1) step: those below k_first end a step
+     * or more before the span, those ending past t_stop start past it. */
+    const real2 span = occupied_span(ray, m, occupied_box);
+    if (!(span.s0 <= span.s1))
+        return 0;
+    const real k_first = floor((span.s0 - t0) * m->inv_step) - 1;
+    const real t_stop = fmin(t_far, span.s1 + m->step);
     int3 skipped = (int3)(-1);
-    for (int k = 0; kept < max_kept;) {
+    for (int k = k_first > 0 ? (int)fmin(k_first, (real)(1 << 30)) : 0; kept < max_kept;) {
         const real t_start = t0 + (real)k * m->step;
         const real t_end = t0 + (real)(k + 1) * m->step;
-        if (!(t_end <= t_far))
+        if (!(t_end <= t_stop))
             break;
         const real3 p = ray->o + ray->d * ((t_start + t_end) * (real)0.5);
         const real3 q = clamp(floor((p - m->box_min) * m->cells_per_unit), (real)0,
@@ -423,7 +481,8 @@ inline real march_start(int ray, __global const real* origins,
         const int block_resolution, const real step, const real3 centre,        \
         const real3 scale, const real far_step, const int max_samples,          \
         const int jitter, const uint2 key,                                      \
-        const uint rng_step, __global const uint* cells, __global const uint* blocks
+        const uint rng_step, __global const uint* cells, __global const uint* blocks, \
+        __global const int* occupied_box
 
 #define MARCH_OF_ARGS                                                           \
     {box_min, cells_per_unit, block_size, resolution, block_resolution, step,    \
@@ -443,7 +502,7 @@ __kernel void march_counts(MARCH_ARGS, __global int* packed_info)
                                 rng_step);
     const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
     packed_info[2 * ray + 1] = march_ray(ray, &r, t0, t_far[ray], max_samples, &m, cells,
-                                         blocks, false, 0, 0, 0, 0);
+                                         blocks, occupied_box, false, 0, 0, 0, 0);
 }
 
 /* The slots below `capacity` that ray `ray` keeps of its packed (start,
@@ -480,8 +539,8 @@ __kernel void march_samples(MARCH_ARGS, const int capacity, __global int* packed
     const real t0 = march_start(ray, origins, directions, t_near[ray], &m, jitter, key,
                                 rng_step);
     const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
-    march_ray(ray, &r, t0, t_far[ray], room, &m, cells, blocks, true, packed_info[2 * ray],
-              t_starts, t_ends, ray_indices);
+    march_ray(ray, &r, t0, t_far[ray], room, &m, cells, blocks, occupied_box, true,
+              packed_info[2 * ray], t_starts, t_ends, ray_indices);
 }
 
 /* ---- cutting a marched batch behind its opaque fronts (training) --------

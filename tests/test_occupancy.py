@@ -22,7 +22,7 @@ from clnerf.models.renderer import Renderer, SceneBounds
 from clnerf.oracle import reference as ref
 from clnerf.run.step import TrainConfig, Trainer
 from clnerf.stages.blocked import from_blocked
-from clnerf.stages.occupancy import OCCUPANCY_BLOCK, OccupancyGrid
+from clnerf.stages.occupancy import OCCUPANCY_BLOCK, OccupancyGrid, pack_bits
 from clnerf.stages.rays import Rays
 from clnerf.stages.sampling import FAR_STEPS_PER_CELL, PackedSamples, Sampler
 
@@ -153,10 +153,44 @@ def test_blocks_are_occupied_when_a_cell_is(rt, rng, resolution):
     np.testing.assert_array_equal(grid.block_bitfield.get(), expected_words(want))
 
 
+def expected_box(occupied, resolution):
+    """The occupied box: (first i, j, k, end i, j, k) of the occupied cells,
+    (G, G, G, 0, 0, 0) when none is."""
+    cells = np.argwhere(np.asarray(occupied).reshape((resolution,) * 3))
+    if not len(cells):
+        return [resolution] * 3 + [0] * 3
+    return list(cells.min(0)) + list(cells.max(0) + 1)
+
+
+@pytest.mark.parametrize("resolution,case", [
+    (16, "sparse"), (20, "sparse"), (36, "sparse"),  # 36^3 / 32: words span rows
+    (7, "one"), (33, "corners"), (10, "empty"), (12, "full")])
+def test_occupied_box_holds_the_occupied_cells(rt, rng, resolution, case):
+    """The box of the occupied cells, per axis, whatever the occupancy; a
+    load_state rebuilds it too."""
+    grid = OccupancyGrid(rt, np.float32, CUBE, resolution)
+    cells = np.zeros((resolution,) * 3, bool)
+    if case == "sparse":
+        cells = rng.uniform(size=cells.shape) < 0.001
+        cells[tuple(rng.integers(0, resolution, 3))] = True
+    elif case == "one":
+        cells[3, 0, 6] = True
+    elif case == "corners":
+        cells[0, resolution - 1, 4] = cells[resolution - 1, 2, 0] = True
+    elif case == "full":
+        cells[:] = True
+    grid.set_occupancy(cells)
+    np.testing.assert_array_equal(grid.occupied_box.get(), expected_box(cells, resolution))
+    other = rng.uniform(size=cells.shape) < 0.01
+    grid.load_state(grid.density.get(), pack_bits(other.reshape(-1)), 3)
+    np.testing.assert_array_equal(grid.occupied_box.get(), expected_box(other, resolution))
+
+
 def test_all_occupied_before_the_first_update(rt):
     grid = OccupancyGrid(rt, np.float32, CUBE, 10)
     np.testing.assert_array_equal(grid.bitfield.get(), expected_words(np.ones(1000, bool)))
     np.testing.assert_array_equal(grid.block_bitfield.get(), expected_words(np.ones(8, bool)))
+    np.testing.assert_array_equal(grid.occupied_box.get(), [0, 0, 0, 10, 10, 10])
     assert grid.occupied_fraction() == 1
 
 
@@ -178,6 +212,9 @@ def test_grid_of_a_sphere_holds_its_cells(rt, dtype):
     occupied = unpack_bits(grid.bitfield.get(), grid.n_cells).reshape((resolution,) * 3)
     assert occupied[far.reshape(occupied.shape) < radius**2].all()
     assert not occupied[near.reshape(occupied.shape) > radius**2].any()
+    box = grid.occupied_box.get()
+    np.testing.assert_array_equal(box, expected_box(occupied, resolution))
+    assert 0 < box[0] < box[3] < resolution  # the sphere's cells, not the grid's
 
 
 # -- the marcher -----------------------------------------------------------------------
@@ -233,11 +270,12 @@ def reference_march(origins, directions, t_near, t_far, occupied, aabb, resoluti
 
 
 def device_march(rt, sampler, origins, directions, grid, step_size, max_samples=1024,
-                 out=None, **options):
-    """Clip and march on the device; host copies (t_near, t_far) and
-    (packed_info, t_starts, t_ends, ray_indices), cut to the total."""
+                 out=None, clip_box=None, **options):
+    """Clip (to the grid's box unless clip_box is given) and march on the
+    device; host copies (t_near, t_far) and (packed_info, t_starts, t_ends,
+    ray_indices), cut to the total."""
     o, d = rt.to_device(origins), rt.to_device(directions)
-    t_near, t_far = Rays(rt, origins.dtype).clip_to_box(o, d, grid.aabb, 0.0, 20.0)
+    t_near, t_far = Rays(rt, origins.dtype).clip_to_box(o, d, clip_box or grid.aabb, 0.0, 20.0)
     samples = sampler.march(o, d, t_near, t_far, grid, step_size, max_samples,
                             out=out, **options)
     total = int(samples.total.get()[0])
@@ -293,6 +331,48 @@ def test_march_matches_reference(rt, dtype, rng, jitter, resolution, steps_per_c
     missing = np.arange(n_rays) % 4 == 1
     assert (counts[missing] == 0).all() and (counts[~missing] > 0).mean() > 0.2
     assert (counts == max_samples).any() == (max_samples < 1024)
+
+
+def confined_occupancy(rng, resolution, cell_fraction):
+    """Cells occupied with probability cell_fraction inside the box of cells
+    [G/4, 3G/4) x [G/3, G) x [0, G/2), which reaches the grid's sides at
+    y = G and z = 0; its two extreme corners occupied, so it is the
+    occupied box."""
+    first = np.array([resolution // 4, resolution // 3, 0])
+    end = np.array([3 * resolution // 4, resolution, resolution // 2])
+    cells = np.zeros((resolution,) * 3, bool)
+    inner = tuple(slice(a, b) for a, b in zip(first, end))
+    cells[inner] = rng.uniform(size=tuple(end - first)) < cell_fraction
+    cells[tuple(first)] = cells[tuple(end - 1)] = True
+    return cells.reshape(-1), list(first) + list(end)
+
+
+@pytest.mark.parametrize("jitter", [False, True])
+@pytest.mark.parametrize("clip_box", [None, (-3.0, -2.0, -1.5, 2.5, 2.0, 3.0)])
+def test_march_clipped_to_the_occupied_box_matches_reference(rt, dtype, rng, jitter,
+                                                             clip_box):
+    """Occupancy confined to a box of cells: the march tests only the
+    candidates near it and keeps exactly the samples of testing every
+    candidate. Rays clipped to a box larger than the grid's have candidates
+    beyond the grid, which the cell lookup clamps into its side cells: where
+    the occupied box reaches a side, those are kept too."""
+    resolution, n_rays = 24, 400
+    occupied, box = confined_occupancy(rng, resolution, 0.3)
+    grid = grid_with(rt, dtype, occupied, resolution)
+    np.testing.assert_array_equal(grid.occupied_box.get(), box)
+    step_size = 2.0 / resolution / 4
+    origins, directions = random_rays(rng, n_rays, dtype)
+    (t_near, t_far), got = device_march(rt, Sampler(rt, dtype), origins, directions, grid,
+                                        step_size, jitter=jitter, seed=5, step=2,
+                                        clip_box=clip_box)
+    offsets = march_offsets(n_rays, 5, 2) if jitter else np.zeros(n_rays)
+    want = reference_march(origins, directions, t_near, t_far, occupied, BOX, resolution,
+                           step_size, 1024, offsets)
+    assert_same_samples(got, want)
+    assert (got[0][:, 1] > 0).mean() > 0.2
+    if clip_box is not None:  # some samples lie beyond the grid, in clamped cells
+        p = origins[got[3]] + directions[got[3]] * ((got[1] + got[2]) / 2)[:, None]
+        assert ((p[:, 1] > BOX[4]) | (p[:, 2] < BOX[2])).any()
 
 
 def test_march_in_an_empty_grid_gives_no_samples(rt, dtype, rng):
@@ -424,13 +504,17 @@ def test_training_through_the_grid_reduces_the_loss(rt):
 # -- mutations ------------------------------------------------------------------------
 
 
-def march_matches(rt, sampler, rng) -> bool:
+def march_matches(rt, sampler, rng, confined=False) -> bool:
+    """The march against the reference, in clustered occupancy or in a
+    fully occupied box of cells (rays clipped to a box beyond the grid's)."""
     resolution = 30
-    occupied = clustered_occupancy(rng, resolution)
+    occupied = (confined_occupancy(rng, resolution, 1.0)[0] if confined
+                else clustered_occupancy(rng, resolution))
+    clip_box = (-3.0, -2.0, -1.5, 2.5, 2.0, 3.0) if confined else None
     grid = grid_with(rt, np.float64, occupied, resolution)
     origins, directions = random_rays(rng, 200, np.float64)
     (t_near, t_far), got = device_march(rt, sampler, origins, directions, grid, 0.02,
-                                        jitter=False)
+                                        jitter=False, clip_box=clip_box)
     want = reference_march(origins, directions, t_near, t_far, occupied, BOX, resolution,
                            0.02, 1024, np.zeros(200))
     return all(np.array_equal(a, b) for a, b in zip(got, want))
@@ -446,6 +530,19 @@ def test_march_mutations_are_caught(rt, rng, old, new):
     assert march_matches(rt, Sampler(rt, np.float64), rng)
     broken = Sampler(rt, np.float64, mutated_source("sampling.cl", old, new))
     assert not march_matches(rt, broken, rng)
+
+
+@pytest.mark.parametrize("old,new", [
+    ("span.s1 + m->step", "span.s1"),                                # stops too early
+    ("* m->inv_step) - 1", "* m->inv_step) + 1"),                   # starts too late
+    ("end.y < g ? hi.y : INFINITY", "hi.y"),                         # no clamped cells beyond
+    ("first.z > 0 ? lo.z : -INFINITY", "lo.z"),                      # ... on either side
+    ("(real)box[0], (real)box[1]", "(real)box[1], (real)box[0]"),  # box axes swapped
+])
+def test_occupied_box_mutations_are_caught(rt, rng, old, new):
+    assert march_matches(rt, Sampler(rt, np.float64), rng, confined=True)
+    broken = Sampler(rt, np.float64, mutated_source("sampling.cl", old, new))
+    assert not march_matches(rt, broken, rng, confined=True)
 
 
 def grid_update_matches(rt, source, rng) -> bool:

@@ -8,7 +8,9 @@ uint32 [ceil(G^3 / 32)]`` (cell (i, j, k), i along x, is c = (i G + j) G + k;
 its bit is bit c % 32 of word c / 32), and a coarse level of B^3 blocks of
 8^3 cells, B = ceil(G / 8), ``block_bitfield: uint32 [ceil(B^3 / 32)]`` in
 the same layout, a block occupied iff any of its cells is (the marcher jumps
-over empty blocks). Update u (the grid's u-th, from 0):
+over empty blocks), and the box of the occupied cells, ``occupied_box: int32
+[6]``, cells [first, end) per axis (the marcher clips its rays to it).
+Update u (the grid's u-th, from 0):
 
 1. picks cells: all of them in the first ``warmup_updates`` updates, then the
    occupied ones and each other cell with probability ``fraction`` (Philox
@@ -24,7 +26,7 @@ over empty blocks). Update u (the grid's u-th, from 0):
    ``1 - exp(-sigma step_size) < opacity_threshold`` (0.01: instant-NGP's
    minimum optical thickness); the mean takes over while the field is still
    faint everywhere (early training), keeping the denser half or so;
-5. rebuilds the coarse level from the bitfield.
+5. rebuilds the coarse level and the occupied box from the bitfield.
 
 Everything runs on the device; the one host read is the number of picked
 cells (one int), which sizes the field's evaluation. The picks depend on the
@@ -112,10 +114,11 @@ class OccupancyGrid(Stage):
         self.block_size = OCCUPANCY_BLOCK * size / resolution  # world units, per axis
         self.updates = 0
         # density: real [G^3]; bitfield: uint32 [ceil(G^3 / 32)]; block_bitfield:
-        # uint32 [ceil(B^3 / 32)]; threshold: real [1]
+        # uint32 [ceil(B^3 / 32)]; occupied_box: int32 [6]; threshold: real [1]
         self.density = rt.zeros(self.n_cells, self.dtype)
         self.bitfield = rt.to_device(all_occupied(self.n_cells))
         self.block_bitfield = rt.to_device(all_occupied(self.block_resolution**3))
+        self.occupied_box = rt.to_device(np.array([0, 0, 0] + [resolution] * 3, np.int32))
         self.threshold = rt.zeros(1, self.dtype)
         # picks: int32 [G^3, 2] (start, count); cells: int32 [G^3]; picked: int32 [1]
         self._picks = rt.empty((self.n_cells, 2), np.int32)
@@ -225,11 +228,15 @@ class OccupancyGrid(Stage):
         self._rebuild_blocks()
 
     def _rebuild_blocks(self):
-        """block_bitfield from bitfield: a block is occupied iff a cell of it is."""
+        """block_bitfield from bitfield (a block is occupied iff a cell of it
+        is) and occupied_box, the box of the occupied cells."""
         words = self.block_bitfield.shape[0]
         self.rt.launch(self.kernel("occupancy_blocks"), words, LOCAL_SIZE, np.int32(words),
                        np.int32(self.resolution), np.int32(self.block_resolution),
                        self.bitfield, self.block_bitfield)
+        self.rt.launch(self.kernel("occupancy_box"), REDUCE_GROUP, REDUCE_GROUP,
+                       np.int32(self.bitfield.shape[0]), np.int32(self.resolution),
+                       self.bitfield, self.occupied_box)
 
 
 def pack_bits(occupied: np.ndarray) -> np.ndarray:

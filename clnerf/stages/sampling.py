@@ -212,7 +212,8 @@ class Sampler(Stage):
         [R] from :meth:`Rays.clip_to_box`; grid: an
         :class:`clnerf.stages.occupancy.OccupancyGrid` (its ``aabb``, ``resolution``,
         ``cells_per_unit``, ``block_resolution``, ``block_size``, ``bitfield``:
-        uint32 [ceil(G^3 / 32)] and ``block_bitfield``: uint32 [ceil(B^3 / 32)]).
+        uint32 [ceil(G^3 / 32)], ``block_bitfield``: uint32 [ceil(B^3 / 32)]
+        and ``occupied_box``: int32 [6]).
         """
         self.check_dtype(origins=origins, directions=directions, t_near=t_near, t_far=t_far)
         n_rays = t_near.shape[0]
@@ -237,7 +238,7 @@ class Sampler(Stage):
                 real3(grid.block_size, self.real), np.int32(grid.resolution),
                 np.int32(grid.block_resolution), real(step_size), real3(centre, self.real),
                 real3(scale, self.real), real(far_step), np.int32(max_samples), np.int32(jitter), philox_key(seed), np.uint32(step),
-                grid.bitfield, grid.block_bitfield)
+                grid.bitfield, grid.block_bitfield, grid.occupied_box)
         self.rt.launch(self.kernel("march_counts"), n_rays, LOCAL_SIZE, *args,
                        samples.packed_info)
         self.pack(samples.packed_info, samples.total)
