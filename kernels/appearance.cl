@@ -21,10 +21,10 @@ inline void load_transform(__global const real *transforms, int i,
                            real3 *d0, real3 *d1, real3 *d2, real3 *b)
 {
     const __global real *t = transforms + 12 * i;
-    *d0 = vload3(0, t);
-    *d1 = vload3(1, t);
-    *d2 = vload3(2, t);
-    *b = vload3(3, t);
+    *d0 = load_real3(0, t);
+    *d1 = load_real3(1, t);
+    *d2 = load_real3(2, t);
+    *b = load_real3(3, t);
 }
 
 /* image_index: int32 [R]; color, out: real [R, 3] (out may not alias color) */
@@ -39,8 +39,8 @@ __kernel void appearance_forward(const int n_rays,
         return;
     real3 d0, d1, d2, b;
     load_transform(transforms, image_index[r], &d0, &d1, &d2, &b);
-    const real3 c = vload3(r, color);
-    vstore3(c + ((real3)(dot(d0, c), dot(d1, c), dot(d2, c)) + b), r, out);
+    const real3 c = load_real3(r, color);
+    store_real3(c + ((real3)(dot(d0, c), dot(d1, c), dot(d2, c)) + b), r, out);
 }
 
 /* image_index: int32 [R]; dout, dcolor: real [R, 3] */
@@ -55,15 +55,15 @@ __kernel void appearance_backward_color(const int n_rays,
         return;
     real3 d0, d1, d2, b;
     load_transform(transforms, image_index[r], &d0, &d1, &d2, &b);
-    const real3 g = vload3(r, dout);
-    vstore3(g + (g.x * d0 + g.y * d1 + g.z * d2), r, dcolor);
+    const real3 g = load_real3(r, dout);
+    store_real3(g + (g.x * d0 + g.y * d1 + g.z * d2), r, dcolor);
 }
 
 /* The terms of ray r in the gradient of its image: rows of g c^T, and g. */
 inline void add_ray(int r, __global const real *color, __global const real *dout,
                     real3 *p0, real3 *p1, real3 *p2, real3 *pb)
 {
-    const real3 c = vload3(r, color), g = vload3(r, dout);
+    const real3 c = load_real3(r, color), g = load_real3(r, dout);
     *p0 += g.x * c;
     *p1 += g.y * c;
     *p2 += g.z * c;
@@ -106,8 +106,8 @@ __kernel void appearance_backward_transforms(const int n_rays,
         sb += pb;
     }
     __global real *dt = dtransforms + 12 * i;
-    vstore3(s0, 0, dt);
-    vstore3(s1, 1, dt);
-    vstore3(s2, 2, dt);
-    vstore3(sb, 3, dt);
+    store_real3(s0, 0, dt);
+    store_real3(s1, 1, dt);
+    store_real3(s2, 2, dt);
+    store_real3(sb, 3, dt);
 }

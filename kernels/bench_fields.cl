@@ -22,8 +22,8 @@
 
 inline real3 plane_wave_colour(const real3 x, __global const real *wave)
 {
-    const real phase = dot(vload3(0, wave), x);
-    const real3 phases = vload3(1, wave);
+    const real phase = dot(load_real3(0, wave), x);
+    const real3 phases = load_real3(1, wave);
     return wave[6] + wave[7] * sin(phase + phases);
 }
 
@@ -34,7 +34,7 @@ inline void field_at(const real3 x, __global const real *params, real *sigma, re
     real3 weighted = 0, mean = 0;
     for (int k = 0; k < N_BLOBS; ++k) {
         __global const real *blob = params + 8 * k;
-        const real3 offset = x - vload3(0, blob);
+        const real3 offset = x - load_real3(0, blob);
         const real s = blob[3];
         const real sigma_k = blob[4] * exp(-dot(offset, offset) / (2 * s * s));
         const real3 colour = (real3)(blob[5], blob[6], blob[7]);
@@ -45,12 +45,12 @@ inline void field_at(const real3 x, __global const real *params, real *sigma, re
     *sigma = total;
     *rgb = total > 0 ? weighted / total : mean;
 #elif defined(FIELD_SLAB)
-    const real z = dot(vload3(0, params), x) - params[3];
+    const real z = dot(load_real3(0, params), x) - params[3];
     const real w = params[4];
     *sigma = params[5] * exp(-z * z / (2 * w * w));
     *rgb = plane_wave_colour(x, params + 6);
 #elif defined(FIELD_SPHERE)
-    const real3 offset = x - vload3(0, params);
+    const real3 offset = x - load_real3(0, params);
     *sigma = dot(offset, offset) < params[3] * params[3] ? params[4] : (real)0;
     *rgb = plane_wave_colour(x, params + 5);
 #else
@@ -70,10 +70,10 @@ __kernel void analytic_field(const int capacity, __global const int *total,
         return;
     const int ray = ray_indices[s];
     const real t = (t_starts[s] + t_ends[s]) * (real)0.5;
-    const real3 x = vload3(ray, origins) + vload3(ray, directions) * t;
+    const real3 x = load_real3(ray, origins) + load_real3(ray, directions) * t;
     real sigma_s;
     real3 rgb_s;
     field_at(x, params, &sigma_s, &rgb_s);
     sigma[s] = sigma_s;
-    vstore3(rgb_s, s, rgb);
+    store_real3(rgb_s, s, rgb);
 }

@@ -59,6 +59,23 @@ inline __attribute__((always_inline)) size_t tail_first_global_id(uint dim)
     return tail_first_group_id(dim) * get_local_size(dim) + get_local_id(dim);
 }
 
+/* Element i of an array of packed triples, real [n, 3], as vload3(i, p) and
+ * vstore3(v, i, p) take it, with plain element accesses: PoCL 3.0 calls
+ * vload3 and vstore3 out of line, and the calls keep it from vectorizing a
+ * kernel across its work-items (gather_rgb_on_random_background, 8064 rays
+ * from 90 800x800 images: 1.79 ms with them, 0.95 ms without). */
+inline __attribute__((always_inline)) real3 load_real3(size_t i, __global const real* p)
+{
+    return (real3)(p[3 * i], p[3 * i + 1], p[3 * i + 2]);
+}
+
+inline __attribute__((always_inline)) void store_real3(real3 v, size_t i, __global real* p)
+{
+    p[3 * i] = v.x;
+    p[3 * i + 1] = v.y;
+    p[3 * i + 2] = v.z;
+}
+
 /* A per-lane mask of a real16 (for select and ?:), and the lanes of sample
  * block `block` that hold samples (index < n_samples): padding lanes false. */
 #ifdef REAL_IS_DOUBLE

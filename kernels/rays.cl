@@ -47,7 +47,7 @@ __kernel void gather_rgb(const int n_rays, const int pixels_per_image,
         return;
     const size_t pixel =
         (size_t)image_index[ray] * pixels_per_image + pixel_index[ray];
-    vstore3(vload3(pixel, images), ray, rgb);
+    store_real3(load_real3(pixel, images), ray, rgb);
 }
 
 /* Training colours on random backgrounds, for images with alpha: ray r
@@ -75,9 +75,9 @@ __kernel void gather_rgb_on_random_background(
         (uint4)(ray, 0, step, PHILOX_STREAM_BACKGROUND), key);
     const real3 drawn = (real3)(philox_uniform(bits.x), philox_uniform(bits.y),
                                 philox_uniform(bits.z));
-    const real3 shared = vload3(0, background);
-    vstore3(vload3(pixel, images) + (1 - alpha[pixel]) * (drawn - shared), ray, rgb);
-    vstore3(drawn, ray, ray_background);
+    const real3 shared = load_real3(0, background);
+    store_real3(load_real3(pixel, images) + (1 - alpha[pixel]) * (drawn - shared), ray, rgb);
+    store_real3(drawn, ray, ray_background);
 }
 
 #if defined(LENS_OPENCV)
@@ -168,8 +168,8 @@ __kernel void rays_from_pixels(const int n_rays, const int width,
                 row2 = vload4(2, pose);
     const real3 d = (real3)(dot(row0.xyz, d_cam), dot(row1.xyz, d_cam),
                             dot(row2.xyz, d_cam));
-    vstore3((real3)(row0.w, row1.w, row2.w), ray, origins);
-    vstore3(normalize(d), ray, directions);
+    store_real3((real3)(row0.w, row1.w, row2.w), ray, origins);
+    store_real3(normalize(d), ray, directions);
 }
 
 /* The interval of t in which o + t d lies in the slab lo <= x <= hi.
@@ -200,7 +200,7 @@ __kernel void clip_to_box(const int n_rays, __global const real* origins,
     const int ray = get_global_id(0);
     if (ray >= n_rays)
         return;
-    const real3 o = vload3(ray, origins), d = vload3(ray, directions);
+    const real3 o = load_real3(ray, origins), d = load_real3(ray, directions);
     const real2 x = slab_interval(o.x, d.x, box_min.x, box_max.x);
     const real2 y = slab_interval(o.y, d.y, box_min.y, box_max.y);
     const real2 z = slab_interval(o.z, d.z, box_min.z, box_max.z);

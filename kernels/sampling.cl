@@ -225,8 +225,8 @@ __kernel void sample_points(const int n_padded, __global const int* total,
     real3 x = 0, d = 0;
     if (s < total[0]) {
         const int ray = ray_indices[s];
-        d = vload3(ray, directions);
-        x = midpoint_position(vload3(ray, origins), d, t_starts[s], t_ends[s], centre, scale);
+        d = load_real3(ray, directions);
+        x = midpoint_position(load_real3(ray, origins), d, t_starts[s], t_ends[s], centre, scale);
     }
     positions[BLOCKED_INDEX(s, 0, 3)] = x.x;
     positions[BLOCKED_INDEX(s, 1, 3)] = x.y;
@@ -462,7 +462,7 @@ inline real march_start(int ray, __global const real* origins,
     if (!jitter)
         return t_near;
 #ifdef SCENE_CONTRACTION
-    const real3 y = (vload3(ray, origins) + vload3(ray, directions) * t_near - m->centre)
+    const real3 y = (load_real3(ray, origins) + load_real3(ray, directions) * t_near - m->centre)
                     * m->scale;
     const real first_step = contracted_step(y, m);
 #else
@@ -500,7 +500,7 @@ __kernel void march_counts(MARCH_ARGS, __global int* packed_info)
     const March m = MARCH_OF_ARGS;
     const real t0 = march_start(ray, origins, directions, t_near[ray], &m, jitter, key,
                                 rng_step);
-    const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
+    const Ray r = make_ray(load_real3(ray, origins), load_real3(ray, directions));
     packed_info[2 * ray + 1] = march_ray(ray, &r, t0, t_far[ray], max_samples, &m, cells,
                                          blocks, occupied_box, false, 0, 0, 0, 0);
 }
@@ -538,7 +538,7 @@ __kernel void march_samples(MARCH_ARGS, const int capacity, __global int* packed
     const March m = MARCH_OF_ARGS;
     const real t0 = march_start(ray, origins, directions, t_near[ray], &m, jitter, key,
                                 rng_step);
-    const Ray r = make_ray(vload3(ray, origins), vload3(ray, directions));
+    const Ray r = make_ray(load_real3(ray, origins), load_real3(ray, directions));
     march_ray(ray, &r, t0, t_far[ray], room, &m, cells, blocks, occupied_box, true,
               packed_info[2 * ray], t_starts, t_ends, ray_indices);
 }
@@ -633,7 +633,7 @@ __kernel void cut_round(const int n_rays, const int round, const int round_sampl
     const int n = min(round_samples, packed.s1 - claimed);
     const int first = atomic_add(round_total, n);
     round_starts[round * n_rays + ray] = first;
-    const real3 o = vload3(ray, origins), d = vload3(ray, directions);
+    const real3 o = load_real3(ray, origins), d = load_real3(ray, directions);
     for (int i = 0; i < n; ++i) {
         const int s = packed.s0 + claimed + i;
         const real3 x = midpoint_position(o, d, t_starts[s], t_ends[s], centre, scale);

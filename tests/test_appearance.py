@@ -144,7 +144,7 @@ def test_bad_input_is_refused(rt):
      "c + ((real3)(dot(d0, c), dot(d2, c), dot(d1, c)) + b)"),  # rows swapped
     ("g + (g.x * d0 + g.y * d1 + g.z * d2)",
      "g + (real3)(dot(d0, g), dot(d1, g), dot(d2, g))"),  # A g instead of A^T g
-    ("*b = vload3(3, t);", "*b = vload3(2, t);"),  # offset read from row 2 of D
+    ("*b = load_real3(3, t);", "*b = load_real3(2, t);"),  # offset read from row 2 of D
     ("if (!any(vload16(0, image_index + r) == (int16)(i)))",
      "if (any(vload16(0, image_index + r) == (int16)(i)))"),  # the wrong blocks skipped
     ("if (image_index[k] == i)", "if (image_index[k] != i)"),  # other images' rays
