@@ -686,7 +686,7 @@ def contracted_march_matches(rt, source, rng) -> bool:
 @pytest.mark.parametrize("old,new", [
     ("((real)2 - (real)1 / n) * (y / n)", "((real)2 - n) * (y / n)"),  # wrong contraction
     ("fmax(m->step, n * n * m->far_step)", "fmax(m->step, n * m->far_step)"),  # far steps
-    ("floor((f + (real)1) * half_cells)", "floor(f * half_cells)"),  # cell of the wrong point
+    ("grid_cell((f + (real)1) * half_cells", "grid_cell(f * half_cells"),  # cell of the wrong point
 ])
 def test_contracted_march_mutations_are_caught(rt, rng, old, new):
     assert contracted_march_matches(rt, None, rng)
