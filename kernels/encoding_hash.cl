@@ -1,10 +1,11 @@
 /* encoding_hash.cl: multiresolution hash encoding (Mueller et al., "Instant
  * Neural Graphics Primitives", 2022), forward and backward into the table.
  *
- * Build defines: N_LEVELS (L), N_FEATURES (F), LOG2_TABLE_SIZE (T), three
- * comma lists of L ints: LEVEL_RESOLUTIONS (N_l), LEVEL_OFFSETS (first table
- * row of level l), LEVEL_HASHED (1 where level l is hashed); and GRAD_ATOMIC
- * (how the backward adds into the table, see there).
+ * Build defines: N_LEVELS (L), N_FEATURES (F), LOG2_TABLE_SIZE (T), comma
+ * lists of ints: LEVEL_RESOLUTIONS (N_l), LEVEL_OFFSETS (first table row of
+ * level l, and the table's row count after the last level's), LEVEL_HASHED
+ * (1 where level l is hashed); and GRAD_ATOMIC (how the backward adds into
+ * the table, see there).
  *
  * A position x in [-1, 1]^3 maps to u = (x + 1) / 2, clamped to [0, 1]^3
  * (a NaN coordinate counts as 0), and on level l to p = u N_l. The cell is
@@ -37,7 +38,7 @@
 #define PRIME_Z 805459861u
 
 __constant int level_resolution[N_LEVELS] = {LEVEL_RESOLUTIONS};
-__constant int level_offset[N_LEVELS] = {LEVEL_OFFSETS};
+__constant int level_offset[N_LEVELS + 1] = {LEVEL_OFFSETS};
 __constant int level_hashed[N_LEVELS] = {LEVEL_HASHED};
 
 #define convert_real16 CLNERF_CAT(convert_, CLNERF_CAT(REAL, 16))
@@ -277,10 +278,30 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
     }
 }
 
-/* grad_table must hold zeros (or a gradient to add to). Global range
- * (work-items per level, L); work-item (item, level) does blocks
- * [item * blocks_per_item, (item + 1) * blocks_per_item). Without
- * GRAD_ATOMIC the host launches one item per level (blocks_per_item >= NB).
+/* Zeros level `level`'s rows of grad_table: the elements before the first
+ * 16-aligned one and after the last whole real16 one by one, the rest as
+ * real16 rows (aligned: buffers start at CL_DEVICE_MEM_BASE_ADDR_ALIGN). */
+INLINE void clear_level(__global real* grad_table, int level)
+{
+    const int end = level_offset[level + 1] * N_FEATURES;
+    int e = level_offset[level] * N_FEATURES;
+    for (; e < end && e % BLOCK != 0; ++e)
+        grad_table[e] = 0;
+    __global real16* rows = (__global real16*)(grad_table + e);
+    const int n_rows = (end - e) / BLOCK;
+    for (int r = 0; r < n_rows; ++r)
+        rows[r] = (real16)0;
+    for (e += n_rows * BLOCK; e < end; ++e)
+        grad_table[e] = 0;
+}
+
+/* Global range (work-items per level, L); work-item (item, level) does
+ * blocks [item * blocks_per_item, (item + 1) * blocks_per_item). With
+ * GRAD_ATOMIC grad_table must hold zeros (the host clears it). Without it
+ * the host launches one item per level (blocks_per_item >= NB), which
+ * zeros its level's rows and then adds into them while they are still in
+ * the cache: lego 800x800, one training run, 7.67 ms a step against 10.46
+ * ms after a clEnqueueFillBuffer of the table (which took another ~1.7 ms).
  * Bounded by limit (int32 [1]; common.h, "Bounded kernels"). */
 __kernel void hash_encode_backward(int n_samples, const int blocks_per_item,
                                    __global const int* restrict limit,
@@ -293,6 +314,9 @@ __kernel void hash_encode_backward(int n_samples, const int blocks_per_item,
     const int n_blocks = (n_samples + BLOCK - 1) / BLOCK;
     const int first = item * blocks_per_item;
     const int end = min(first + blocks_per_item, n_blocks);
+#if !GRAD_ATOMIC
+    clear_level(grad_table, level);
+#endif
     for (int block = first; block < end; ++block)
         accumulate_block(x, dy, grad_table, n_samples, block, level);
 }

@@ -296,6 +296,43 @@ def test_out_buffers_are_reused_and_overwritten(rt, rng):
     np.testing.assert_array_equal(grad.get(), first)  # zeroed, not accumulated
 
 
+def overwrites_every_row(rt, stage, dtype, rng) -> bool:
+    """Whether a backward into a table gradient full of NaN gives the
+    reference gradient, 0 exactly in the rows no sample touches."""
+    config = stage.config
+    x, dy = positions(rng, 50, dtype), rng.normal(size=(50, config.n_outputs)).astype(dtype)
+    out = rt.to_device(np.full((config.n_rows, config.n_features), np.nan, dtype))
+    got = stage.backward(rt.to_device(to_blocked(x)), rt.to_device(to_blocked(dy)), 50,
+                         out=out).get()
+    want = reference_backward(x.astype(np.float64), dy.astype(np.float64), config)
+    assert (want == 0).any()
+    return (np.array_equal(got == 0, want == 0)
+            and np.allclose(got, want, rtol=0,
+                            atol=np.max(backward_tolerance(config, dtype, x, dy))))
+
+
+@pytest.mark.parametrize("accumulate", ACCUMULATE)
+@pytest.mark.parametrize("name", ["mixed", "three_features"])  # levels start unaligned
+def test_backward_overwrites_every_row_of_out(rt, dtype, rng, accumulate, name):
+    """Every row of out is written (the serial kernel zeros each level's
+    rows itself: one by one up to the first 16-aligned element and after
+    the last, real16 rows between)."""
+    config = CONFIGS[name]
+    assert any(offset * config.n_features % 16 for offset in config.level_offsets[1:])
+    assert overwrites_every_row(rt, encoder(rt, dtype, config, accumulate), dtype, rng)
+
+
+@pytest.mark.parametrize("old,new", [
+    ("e % BLOCK != 0; ++e)\n        grad_table[e] = 0;", "e % BLOCK != 0; ++e)\n        ;"),
+    ("e < end; ++e)\n        grad_table[e] = 0;", "e < end; ++e)\n        ;"),
+    ("rows[r] = (real16)0;", ";"),
+])
+def test_level_clear_mutations_are_caught(rt, rng, old, new):
+    stage = encoder(rt, np.float64, CONFIGS["three_features"], "serial",
+                    mutated_source("encoding_hash.cl", old, new))
+    assert not overwrites_every_row(rt, stage, np.float64, rng)
+
+
 def test_shapes_and_dtypes_are_checked(rt, rng):
     stage = encoder(rt, np.float32, CONFIGS["mixed"])
     x = rt.to_device(to_blocked(positions(rng, 20, np.float32)))

@@ -27,11 +27,14 @@ ways are built (``accumulate``):
   adding plainly; levels have disjoint rows, so nothing races and no atomics
   are needed. L-way parallel: plenty for a CPU, far too little for a GPU.
   Lane by lane, the 8 corners of a lane together, a row's F features as one
-  vector for F in {2, 4, 8, 16} (the kernel file has the measurements).
+  vector for F in {2, 4, 8, 16} (the kernel file has the measurements). The
+  work-item zeros its level's rows first, so its adds find them in the
+  cache (faster than clearing the table before the launch).
 - ``"atomic"``: one work-item per (sample block, level), adding with a
   compare-and-swap loop on the value's bits (int32 for float32; int64,
-  ``cl_khr_int64_base_atomics``, for float64). Parallel in every sample:
-  the choice for a GPU (not measured here: no GPU was at hand).
+  ``cl_khr_int64_base_atomics``, for float64), into the table cleared
+  before the launch. Parallel in every sample: the choice for a GPU (not
+  measured here: no GPU was at hand).
 
 ``"auto"`` takes serial on CPU devices and atomic elsewhere. Measured on PoCL
 (2 cores, S = 262144, L = 16, F = 2, T = 19, float32, the 49 MB gradient
@@ -157,7 +160,7 @@ class HashEncodingConfig:
         return dict(N_LEVELS=self.n_levels, N_FEATURES=self.n_features,
                     LOG2_TABLE_SIZE=self.log2_table_size,
                     LEVEL_RESOLUTIONS=c_list(self.resolutions),
-                    LEVEL_OFFSETS=c_list(self.level_offsets),
+                    LEVEL_OFFSETS=c_list(self.level_offsets + [self.n_rows]),
                     LEVEL_HASHED=c_list(self.hashed))
 
 
@@ -277,8 +280,8 @@ class HashEncoding(Stage):
         # grad_table: real [rows, F]
         grad = output(self.rt, out, (self.config.n_rows, self.config.n_features),
                       self.dtype, "grad_table")
-        self.rt.clear(grad)  # ~6 ms for the default 49 MB table
         if self.accumulate == "atomic":
+            self.rt.clear(grad)  # the serial kernel clears each level's rows itself
             items, per_item, local = blocks, 1, ATOMIC_LOCAL
         else:
             items, per_item, local = 1, max(blocks, 1), SERIAL_LOCAL
