@@ -122,3 +122,22 @@ def test_the_ngp_forward_of_kept_samples_takes_the_density_pass_features(rt, rng
     want = field.forward(rt.to_device(to_blocked(x[sources])), d, 32)[0].get()
     assert not np.array_equal(field.forward(moved, d, 32)[0].get(), want)
     np.testing.assert_array_equal(got, want)
+
+
+def test_density_parts_of_an_earlier_capacity_are_freed(rt, rng):
+    """Rounds whose parts start at new slots (a grown capacity) free the
+    parts of the old ones once a part is allocated; a pass over the same
+    slots (an occupancy update's, then a cut's) allocates nothing."""
+    field = FIELDS["ngp"](rt, np.float32)
+    x = rt.to_device(to_blocked(rng.uniform(-0.5, 0.5, size=(64, 3)).astype(np.float32)))
+    for first in (0, 128, 256):
+        field.density(x, 64, first=first)
+    assert sorted(field._density_parts) == [0, 128, 256]
+    parts = dict(field._density_parts)
+    field.density(x, 64)  # an update's pass
+    for first in (0, 128, 256):
+        field.density(x, 64, first=first)
+    assert all(field._density_parts[f] is parts[f] for f in parts)
+    for first in (0, 200, 400):
+        field.density(x, 64, first=first)
+    assert sorted(field._density_parts) == [0, 200, 400]

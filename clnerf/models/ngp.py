@@ -178,13 +178,17 @@ class NGPField:
 
     def _density_features(self, first: int, nb: int):
         """The part of the density pass's hash features from slot ``first``
-        on, nb blocks, real [nb, L F, 16]; first 0 starts a new pass."""
+        on, nb blocks, real [nb, L F, 16]; first 0 starts a new pass. A part
+        allocated (or grown) frees those the current pass has not used: an
+        earlier capacity's, whose rounds started at other slots."""
         if first == 0:
             self._pass = []
         if first not in self._pass:
             self._pass.append(first)
         part = self._density_parts.get(first)
         if part is None or part.shape[0] < nb:
+            self._density_parts = {f: p for f, p in self._density_parts.items()
+                                   if f in self._pass}
             part = self._density_parts[first] = self.rt.empty(
                 (nb, self.density_net.config.n_in, BLOCK), self.dtype)
         return part[:nb]

@@ -228,8 +228,9 @@ class Renderer:
         keeps its nearest samples below, later rays none). The batch then
         renders those (:meth:`render` runs the network over the slots); the
         number kept, uncapped, starts on its way to the host (``batch.kept``,
-        a PendingRead of int32 [1]), after the number evaluated
-        (``batch.evaluated``)."""
+        a PendingRead of int32 [1]), after the sizes of the density pass's
+        rounds (``batch.evaluated``, a PendingRead of CutRounds.counts: their
+        sum is the number evaluated)."""
         marched = self.evaluated_slots(batch)
         s = batch.buffers
         slots = min(marched, max(BLOCK, -(-slots // BLOCK) * BLOCK))
@@ -238,7 +239,7 @@ class Renderer:
             s.samples.first(marched), batch.origins, batch.directions, self.bounds.aabb,
             self.field.density, transmittance, state, s.cut_samples(slots), s.kept_total)
         batch.marched, batch.slots = marched, slots
-        batch.evaluated = EvaluatedCount(self.rt.read_later(state.counts), state)
+        batch.evaluated = self.rt.read_later(state.counts)
         batch.kept = self.rt.read_later(s.kept_total)
 
     def _positions(self, samples: PackedSamples, batch: "RayBatch"):
@@ -366,21 +367,7 @@ class RayBatch:
     samples: PackedSamples | None = None  # what cut_behind kept (None: the marched ones)
     marched: int | None = None  # the marched slots, once cut_behind cut them to `slots`
     kept: PendingRead | None = None  # the number cut_behind kept, on its way
-    evaluated: "EvaluatedCount | None" = None  # ... and the number its density pass evaluated
-
-
-@dataclass(frozen=True)
-class EvaluatedCount:
-    """The samples a cut's density pass evaluated, on their way to the host
-    (the sizes of its rounds)."""
-
-    counts: PendingRead  # of CutRounds.counts
-    rounds: CutRounds
-
-    def arrived(self) -> int | None:
-        """The count, if its copy has arrived (never waits); else None."""
-        counts = self.counts.arrived()
-        return None if counts is None else self.rounds.evaluated(counts)
+    evaluated: PendingRead | None = None  # ... and its density pass's round sizes (CutRounds.counts)
 
 
 def balanced_chunk(n: int, chunk: int) -> int:

@@ -279,7 +279,7 @@ class Trainer:
             if kept is None or evaluated is None:
                 return
             self._samples_counted += min(int(kept[0]), slots)
-            self._evaluated += evaluated
+            self._evaluated += int(evaluated.sum())
             self._uncounted.pop(0)
 
     def _learn_kept_share(self, previous):

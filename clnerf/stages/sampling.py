@@ -84,7 +84,8 @@ class CutRounds:
     round_starts: cla.Array  # int32 [n_rounds + 1, R]: each ray's first slot in a round
     totals: list             # n_rounds + 2 of int32 [1]: each round's samples (the bound
     # of its density launches), the last one the closing call's (unused)
-    counts: cla.Array        # int32 [n_rounds + 1]: the rounds' sizes, for the host
+    counts: cla.Array        # int32 [n_rounds + 1]: the rounds' sizes, for the host (their
+    # sum: the samples the cut evaluated)
     positions: cla.Array     # real [NB, 3, 16]: a round's sample positions (C slots)
 
     @classmethod
@@ -103,12 +104,6 @@ class CutRounds:
                    # hold zeros or an earlier round's positions (the encoding reads
                    # them and masks their features)
                    rt.zeros((n_blocks(capacity), 3, BLOCK), dtype))
-
-    @staticmethod
-    def evaluated(counts: np.ndarray) -> int:
-        """The samples whose densities the last cut evaluated, from a host
-        copy of :attr:`counts`."""
-        return int(counts.sum())
 
     @property
     def n_rays(self) -> int:
