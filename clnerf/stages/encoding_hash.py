@@ -257,11 +257,10 @@ class HashEncoding(Stage):
         y = output(self.rt, out, (blocks, self.config.n_outputs, BLOCK), self.dtype, "y")
         for group in range(0, max(len(parts), 1), GATHER_PARTS):
             chosen = list(parts[group:group + GATHER_PARTS])
-            firsts = [first for first, _ in chosen] + [0] * (GATHER_PARTS - len(chosen))
-            sizes = ([y_from.shape[0] * BLOCK for _, y_from in chosen]
-                     + [0] * (GATHER_PARTS - len(chosen)))
-            buffers = [y_from for _, y_from in chosen] or [y]
-            buffers += [buffers[0]] * (GATHER_PARTS - len(buffers))  # unused: size 0
+            unused = GATHER_PARTS - len(chosen)  # size 0: never read
+            firsts = [first for first, _ in chosen] + [0] * unused
+            sizes = [y_from.shape[0] * BLOCK for _, y_from in chosen] + [0] * unused
+            buffers = [y_from for _, y_from in chosen] + [y] * unused
             self.rt.launch(self._gather_kernel, blocks, GATHER_LOCAL, np.int32(n_samples),
                            sources, count, cltypes.make_int4(*firsts),
                            cltypes.make_int4(*sizes), *buffers, y)
