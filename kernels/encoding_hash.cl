@@ -105,11 +105,62 @@ INLINE void level_corners(__global const real16* x, int block, int level,
     }
 }
 
+/* For F = 2, 4, 8 or 16 a table row's F features are read and (without
+ * GRAD_ATOMIC) added as one real_row vector: one load, add and store
+ * instead of F. Between the [F][16] feature-major values of a block and
+ * the [16][F] lane-major rows of its lanes, the two shuffles below. */
+#if N_FEATURES == 2 || N_FEATURES == 4 || N_FEATURES == 8 || N_FEATURES == 16
+#define ROW_VECTORS 1
+typedef CLNERF_CAT(REAL, N_FEATURES) real_row;
+
+/* v[0..F) read as one sequence of 16 F values, v[0] first, is replaced by
+ * its perfect shuffle: out[2 i] = in[i], out[2 i + 1] = in[i + 8 F]. That
+ * rotates the bits of a value's position (f, lane) left by one, so log2 F
+ * shuffles turn feature-major [F][16] into lane-major [16][F]: lane l's row
+ * is real_row l of the array. Component lists compile to one vpermt2ps
+ * per output vector. */
+INLINE void perfect_shuffle(real16 v[N_FEATURES])
+{
+    real16 in[N_FEATURES];
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f)
+        in[f] = v[f];
+#pragma unroll
+    for (int j = 0; j < N_FEATURES / 2; ++j) {
+        const real16 a = in[j], b = in[j + N_FEATURES / 2];
+        v[2 * j] = (real16)(a.s0, b.s0, a.s1, b.s1, a.s2, b.s2, a.s3, b.s3,
+                            a.s4, b.s4, a.s5, b.s5, a.s6, b.s6, a.s7, b.s7);
+        v[2 * j + 1] = (real16)(a.s8, b.s8, a.s9, b.s9, a.sa, b.sa, a.sb, b.sb,
+                                a.sc, b.sc, a.sd, b.sd, a.se, b.se, a.sf, b.sf);
+    }
+}
+
+/* The inverse: out[i] = in[2 i], out[i + 8 F] = in[2 i + 1] (the bits of a
+ * position rotated right by one); log2 F of them turn lane-major rows back
+ * into feature-major vectors. */
+INLINE void perfect_unshuffle(real16 v[N_FEATURES])
+{
+    real16 in[N_FEATURES];
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f)
+        in[f] = v[f];
+#pragma unroll
+    for (int j = 0; j < N_FEATURES / 2; ++j) {
+        const real16 a = in[2 * j], b = in[2 * j + 1];
+        v[j] = (real16)(a.even, b.even);
+        v[j + N_FEATURES / 2] = (real16)(a.odd, b.odd);
+    }
+}
+#else
+#define ROW_VECTORS 0
+#endif
+
 /* table[e[lane]] for the 16 lanes. On an AVX-512 CPU (PoCL compiles for the
  * host) one vgatherdps instruction: the forward took 31 ms instead of 46 ms
  * with the 16 scalar loads and inserts that LLVM makes of the portable form
  * (S = 262144, L = 16, T = 19). float64 (the checking path) keeps that form. */
 #if defined(__AVX512F__) && !defined(REAL_IS_DOUBLE)
+#define GATHER_INSTRUCTION 1
 typedef float avx512_floats __attribute__((vector_size(64)));
 typedef int avx512_ints __attribute__((vector_size(64)));
 INLINE real16 gather16(__global const real* table, uint16 e)
@@ -121,6 +172,7 @@ INLINE real16 gather16(__global const real* table, uint16 e)
         (ushort)0xffff, sizeof(float)));
 }
 #else
+#define GATHER_INSTRUCTION 0
 INLINE real16 gather16(__global const real* table, uint16 e)
 {
     return (real16)(table[e.s0], table[e.s1], table[e.s2], table[e.s3],
@@ -131,7 +183,12 @@ INLINE real16 gather16(__global const real* table, uint16 e)
 #endif
 
 /* Global range (NB, L): work-item (block, level). Padding lanes give 0.
- * Bounded by limit (int32 [1]; common.h, "Bounded kernels"). */
+ * Bounded by limit (int32 [1]; common.h, "Bounded kernels"). A corner's
+ * rows are read one real_row a lane where F allows (half the loads and
+ * vector inserts for F = 2; 75k samples, L = 16, alone on two cores: T = 14
+ * 6.98 against 7.76 ms, T = 17 13.47 against 14.02, T = 18 15.40 against
+ * 15.77, where the larger tables miss the caches), except on AVX-512,
+ * whose gather instruction takes a feature of 16 lanes at once. */
 __kernel void hash_encode_forward(int n_samples, __global const int* restrict limit,
                                   __global const real16* restrict x,
                                   __global const real* restrict table,
@@ -144,14 +201,33 @@ __kernel void hash_encode_forward(int n_samples, __global const int* restrict li
     cell_corners corners;
     level_corners(x, block, level, &corners);
     const lane_mask valid = sample_lanes(block, n_samples);
+    real16 feature[N_FEATURES];
 #pragma unroll
-    for (int f = 0; f < N_FEATURES; ++f) {
-        real16 feature = 0;
+    for (int f = 0; f < N_FEATURES; ++f)
+        feature[f] = 0;
 #pragma unroll
-        for (int b = 0; b < 8; ++b)
-            feature += corners.weight[b] * gather16(table + f, corners.element[b]);
-        y[block * N_OUTPUTS + level * N_FEATURES + f] = valid ? feature : (real16)0;
+    for (int b = 0; b < 8; ++b) {
+        real16 corner[N_FEATURES];  /* corner b's features: [F][16] */
+#if ROW_VECTORS && !GATHER_INSTRUCTION
+#pragma unroll
+        for (int lane = 0; lane < BLOCK; ++lane)
+            ((real_row*)corner)[lane] = *(__global const real_row*)(
+                table + ((const uint*)&corners.element[b])[lane]);
+#pragma unroll
+        for (int width = 1; width < N_FEATURES; width *= 2)
+            perfect_unshuffle(corner);
+#else
+#pragma unroll
+        for (int f = 0; f < N_FEATURES; ++f)
+            corner[f] = gather16(table + f, corners.element[b]);
+#endif
+#pragma unroll
+        for (int f = 0; f < N_FEATURES; ++f)
+            feature[f] += corners.weight[b] * corner[f];
     }
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f)
+        y[block * N_OUTPUTS + level * N_FEATURES + f] = valid ? feature[f] : (real16)0;
 }
 
 /* ---- backward: grad_table[row, f] += weight dy, for every lane and corner.
@@ -194,39 +270,10 @@ INLINE void add_to_table(__global real* element, real value)
 }
 #endif
 
-/* Without GRAD_ATOMIC, and for F = 2, 4, 8 or 16, a row's F features are
- * added as one real_row vector (one load, add and store instead of F):
- * S = 64512 samples along 2304 rays, L = 16, F = 2, T = 17 (model ngp):
- * 5.7 -> 4.8 ms. The atomic path adds feature by feature (a
- * compare-and-swap is one element wide). */
-#if !GRAD_ATOMIC && (N_FEATURES == 2 || N_FEATURES == 4 || N_FEATURES == 8 || N_FEATURES == 16)
-#define ROW_VECTORS 1
-typedef CLNERF_CAT(REAL, N_FEATURES) real_row;
-
-/* v[0..F) read as one sequence of 16 F values, v[0] first, is replaced by
- * its perfect shuffle: out[2 i] = in[i], out[2 i + 1] = in[i + 8 F]. That
- * rotates the bits of a value's position (f, lane) left by one, so log2 F
- * shuffles turn feature-major [F][16] into lane-major [16][F]: lane l's row
- * is real_row l of the array. Component lists compile to one vpermt2ps
- * per output vector. */
-INLINE void perfect_shuffle(real16 v[N_FEATURES])
-{
-    real16 in[N_FEATURES];
-#pragma unroll
-    for (int f = 0; f < N_FEATURES; ++f)
-        in[f] = v[f];
-#pragma unroll
-    for (int j = 0; j < N_FEATURES / 2; ++j) {
-        const real16 a = in[j], b = in[j + N_FEATURES / 2];
-        v[2 * j] = (real16)(a.s0, b.s0, a.s1, b.s1, a.s2, b.s2, a.s3, b.s3,
-                            a.s4, b.s4, a.s5, b.s5, a.s6, b.s6, a.s7, b.s7);
-        v[2 * j + 1] = (real16)(a.s8, b.s8, a.s9, b.s9, a.sa, b.sa, a.sb, b.sb,
-                                a.sc, b.sc, a.sd, b.sd, a.se, b.se, a.sf, b.sf);
-    }
-}
-#else
-#define ROW_VECTORS 0
-#endif
+/* Without GRAD_ATOMIC the backward adds whole rows (S = 64512 samples along
+ * 2304 rays, L = 16, F = 2, T = 17, model ngp: 5.7 -> 4.8 ms); the atomic
+ * path adds feature by feature (a compare-and-swap is one element wide). */
+#define ADD_ROWS (ROW_VECTORS && !GRAD_ATOMIC)
 
 /* Adds the contributions of block `block`'s samples on level `level`. One
  * pass over the lanes adds all 8 corners of a lane: consecutive samples of
@@ -257,7 +304,7 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
 #pragma unroll
         for (int f = 0; f < N_FEATURES; ++f)
             value[b][f] = corners.weight[b] * dy_level[f];
-#if ROW_VECTORS
+#if ADD_ROWS
 #pragma unroll
         for (int width = 1; width < N_FEATURES; width *= 2)
             perfect_shuffle(value[b]);
@@ -267,7 +314,7 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
 #pragma unroll
         for (int b = 0; b < 8; ++b) {
             const uint row_start = ((const uint*)&corners.element[b])[lane];
-#if ROW_VECTORS
+#if ADD_ROWS
             *(__global real_row*)(grad_table + row_start) += ((const real_row*)value[b])[lane];
 #else
 #pragma unroll
@@ -331,10 +378,12 @@ __kernel void hash_encode_backward(int n_samples, const int blocks_per_item,
  * parts a launch (unused ones have n_from 0); the host launches again for
  * more.
  * One work-item per block of 16 samples: each lane finds its part and its
- * source's element once, then every feature row of the block is read from
- * the lanes' sources and written as one real16 (53k samples from four
- * parts, alone on two cores: 1.5 ms; one launch per part, each over every
- * sample, as before, took 3.6).
+ * source's element once (its own element of y where no part holds it),
+ * then every feature row of the block is built in registers from one load
+ * per lane and written as one real16. 53k samples from four parts in runs
+ * of about ten, alone on two cores: 1.5 ms; copying lane by lane into a
+ * private row read back as a real16 (store-forwarding stalls) took 2.3,
+ * one launch per part, each over every sample, 3.6.
  * sources: int32 [>= count[0]] slots of the density pass; count: int32 [1];
  * firsts, n_froms: the parts' first slots and sizes; part_j: real
  * [ceil(n_from_j / 16), L F, 16]; y: real [NB, L F, 16]. */
@@ -357,41 +406,32 @@ __kernel void hash_encode_gather(const int n_samples,
     __global const real* const parts[GATHER_PARTS] = {part_0, part_1, part_2, part_3};
     const int first[GATHER_PARTS] = {firsts.s0, firsts.s1, firsts.s2, firsts.s3};
     const int n_from[GATHER_PARTS] = {n_froms.s0, n_froms.s1, n_froms.s2, n_froms.s3};
-    /* lane l reads from[l] + f BLOCK for feature f; 0 keeps y's value */
+    /* lane l reads from[l][f BLOCK] for feature f: a part's element, or its
+     * own element of y (kept, or zeroed after the read) */
     __global const real* from[BLOCK];
-    bool zero[BLOCK], keeps = false;
+    __global real16* const out = y + block * N_OUTPUTS;
+#pragma unroll
     for (int lane = 0; lane < BLOCK; ++lane) {
         const int s = block * BLOCK + lane;
-        from[lane] = 0;
-        zero[lane] = s >= n_kept;
-        if (zero[lane])
+        from[lane] = (__global const real*)out + lane;
+        if (s >= n_kept)
             continue;
         const int slot = sources[s];
+#pragma unroll
         for (int j = 0; j < GATHER_PARTS; ++j) {
             const int source = slot - first[j];
             if (source >= 0 && source < n_from[j])
                 from[lane] = parts[j] + BLOCKED_INDEX(source, 0, N_OUTPUTS);
         }
-        keeps |= from[lane] == 0;
     }
-    real16 rows[N_OUTPUTS];
+    const lane_mask kept = sample_lanes(block, n_kept);
 #pragma unroll
-    for (int f = 0; f < N_OUTPUTS; ++f)
-        rows[f] = keeps ? y[block * N_OUTPUTS + f] : (real16)0;
-    for (int lane = 0; lane < BLOCK; ++lane) {
-        __global const real* const lane_from = from[lane];
-        real* const lanes = (real*)rows + lane;
-        if (lane_from) {
-#pragma unroll
-            for (int f = 0; f < N_OUTPUTS; ++f)
-                lanes[f * BLOCK] = lane_from[f * BLOCK];
-        } else if (zero[lane]) {
-#pragma unroll
-            for (int f = 0; f < N_OUTPUTS; ++f)
-                lanes[f * BLOCK] = 0;
-        }
+    for (int f = 0; f < N_OUTPUTS; ++f) {
+        const int e = f * BLOCK;
+        const real16 row = (real16)(from[0][e], from[1][e], from[2][e], from[3][e],
+                                    from[4][e], from[5][e], from[6][e], from[7][e],
+                                    from[8][e], from[9][e], from[10][e], from[11][e],
+                                    from[12][e], from[13][e], from[14][e], from[15][e]);
+        out[f] = kept ? row : (real16)0;
     }
-#pragma unroll
-    for (int f = 0; f < N_OUTPUTS; ++f)
-        y[block * N_OUTPUTS + f] = rows[f];
 }

@@ -483,15 +483,30 @@ COMMON_MUTATIONS = [
 ]
 FEATURE_OFFSET = ("add_to_table(grad_table + row_start + f,",
                   "add_to_table(grad_table + row_start,")
-# (accumulate, config, old, new): each backward path, where it runs. Feature by
-# feature: the atomic kernel and the serial one for F = 3; row vectors: the
-# serial kernel for F = 2 (rows left unshuffled) and F = 4 (shuffled once,
-# not twice).
+GATHER_OFFSET = ("corner[f] = gather16(table + f,", "corner[f] = gather16(table,")
+
+
+def shuffle_loop(shuffle: str, old: str, new: str) -> tuple[str, str]:
+    """A mutation of the loop that applies ``shuffle`` log2 F times."""
+    line = f"width *= 2)\n            {shuffle}("
+    return line.replace("width *= 2", old), line.replace("width *= 2", new)
+
+
+# (accumulate, config, old, new): each path, where it runs. Feature by feature:
+# the atomic backward and the serial one for F = 3, the forward for F = 3; row
+# vectors: the forward and the serial backward for F = 2 (rows left unshuffled)
+# and F = 4 (shuffled once, not twice), the forward's lanes' rows.
 PATH_MUTATIONS = [
     ("atomic", "mixed", *FEATURE_OFFSET),
     ("serial", "three_features", *FEATURE_OFFSET),
-    ("serial", "mixed", "width < N_FEATURES", "width < 1"),
-    ("serial", "four_features", "width *= 2", "width *= 4"),
+    ("serial", "three_features", *GATHER_OFFSET),
+    ("serial", "mixed", *shuffle_loop("perfect_shuffle", "width < N_FEATURES; width *= 2",
+                                      "width < 1; width *= 2")),
+    ("serial", "four_features", *shuffle_loop("perfect_shuffle", "width *= 2", "width *= 4")),
+    ("atomic", "mixed", *shuffle_loop("perfect_unshuffle", "width < N_FEATURES; width *= 2",
+                                      "width < 1; width *= 2")),
+    ("serial", "four_features", *shuffle_loop("perfect_unshuffle", "width *= 2", "width *= 4")),
+    ("serial", "mixed", "&corners.element[b])[lane]);", "&corners.element[b])[0]);"),
 ]
 
 
