@@ -117,9 +117,11 @@ typedef CLNERF_CAT(REAL, N_FEATURES) real_row;
  * its perfect shuffle: out[2 i] = in[i], out[2 i + 1] = in[i + 8 F]. That
  * rotates the bits of a value's position (f, lane) left by one, so log2 F
  * shuffles turn feature-major [F][16] into lane-major [16][F]: lane l's row
- * is real_row l of the array. Component lists compile to one vpermt2ps
- * per output vector. */
-INLINE void perfect_shuffle(real16 v[N_FEATURES])
+ * is real_row l of the array. The inverse (out[i] = in[2 i], out[i + 8 F]
+ * = in[2 i + 1]) rotates them right: log2 F of those turn lane-major rows
+ * back into feature-major vectors. Component lists compile to one
+ * vpermt2ps per output vector. */
+INLINE void perfect_shuffle(real16 v[N_FEATURES], const bool inverse)
 {
     real16 in[N_FEATURES];
 #pragma unroll
@@ -127,28 +129,17 @@ INLINE void perfect_shuffle(real16 v[N_FEATURES])
         in[f] = v[f];
 #pragma unroll
     for (int j = 0; j < N_FEATURES / 2; ++j) {
-        const real16 a = in[j], b = in[j + N_FEATURES / 2];
-        v[2 * j] = (real16)(a.s0, b.s0, a.s1, b.s1, a.s2, b.s2, a.s3, b.s3,
-                            a.s4, b.s4, a.s5, b.s5, a.s6, b.s6, a.s7, b.s7);
-        v[2 * j + 1] = (real16)(a.s8, b.s8, a.s9, b.s9, a.sa, b.sa, a.sb, b.sb,
-                                a.sc, b.sc, a.sd, b.sd, a.se, b.se, a.sf, b.sf);
-    }
-}
-
-/* The inverse: out[i] = in[2 i], out[i + 8 F] = in[2 i + 1] (the bits of a
- * position rotated right by one); log2 F of them turn lane-major rows back
- * into feature-major vectors. */
-INLINE void perfect_unshuffle(real16 v[N_FEATURES])
-{
-    real16 in[N_FEATURES];
-#pragma unroll
-    for (int f = 0; f < N_FEATURES; ++f)
-        in[f] = v[f];
-#pragma unroll
-    for (int j = 0; j < N_FEATURES / 2; ++j) {
-        const real16 a = in[2 * j], b = in[2 * j + 1];
-        v[j] = (real16)(a.even, b.even);
-        v[j + N_FEATURES / 2] = (real16)(a.odd, b.odd);
+        if (inverse) {
+            const real16 a = in[2 * j], b = in[2 * j + 1];
+            v[j] = (real16)(a.even, b.even);
+            v[j + N_FEATURES / 2] = (real16)(a.odd, b.odd);
+        } else {
+            const real16 a = in[j], b = in[j + N_FEATURES / 2];
+            v[2 * j] = (real16)(a.s0, b.s0, a.s1, b.s1, a.s2, b.s2, a.s3, b.s3,
+                                a.s4, b.s4, a.s5, b.s5, a.s6, b.s6, a.s7, b.s7);
+            v[2 * j + 1] = (real16)(a.s8, b.s8, a.s9, b.s9, a.sa, b.sa, a.sb, b.sb,
+                                    a.sc, b.sc, a.sd, b.sd, a.se, b.se, a.sf, b.sf);
+        }
     }
 }
 #else
@@ -215,7 +206,7 @@ __kernel void hash_encode_forward(int n_samples, __global const int* restrict li
                 table + ((const uint*)&corners.element[b])[lane]);
 #pragma unroll
         for (int width = 1; width < N_FEATURES; width *= 2)
-            perfect_unshuffle(corner);
+            perfect_shuffle(corner, true);
 #else
 #pragma unroll
         for (int f = 0; f < N_FEATURES; ++f)
@@ -307,7 +298,7 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
 #if ADD_ROWS
 #pragma unroll
         for (int width = 1; width < N_FEATURES; width *= 2)
-            perfect_shuffle(value[b]);
+            perfect_shuffle(value[b], false);
 #endif
     }
     for (int lane = 0; lane < n_lanes; ++lane) {

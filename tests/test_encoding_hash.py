@@ -488,7 +488,7 @@ GATHER_OFFSET = ("corner[f] = gather16(table + f,", "corner[f] = gather16(table,
 
 def shuffle_loop(shuffle: str, old: str, new: str) -> tuple[str, str]:
     """A mutation of the loop that applies ``shuffle`` log2 F times."""
-    line = f"width *= 2)\n            {shuffle}("
+    line = f"width *= 2)\n            {shuffle}"
     return line.replace("width *= 2", old), line.replace("width *= 2", new)
 
 
@@ -500,12 +500,12 @@ PATH_MUTATIONS = [
     ("atomic", "mixed", *FEATURE_OFFSET),
     ("serial", "three_features", *FEATURE_OFFSET),
     ("serial", "three_features", *GATHER_OFFSET),
-    ("serial", "mixed", *shuffle_loop("perfect_shuffle", "width < N_FEATURES; width *= 2",
+    ("serial", "mixed", *shuffle_loop("perfect_shuffle(value[b]", "width < N_FEATURES; width *= 2",
                                       "width < 1; width *= 2")),
-    ("serial", "four_features", *shuffle_loop("perfect_shuffle", "width *= 2", "width *= 4")),
-    ("atomic", "mixed", *shuffle_loop("perfect_unshuffle", "width < N_FEATURES; width *= 2",
+    ("serial", "four_features", *shuffle_loop("perfect_shuffle(value[b]", "width *= 2", "width *= 4")),
+    ("atomic", "mixed", *shuffle_loop("perfect_shuffle(corner", "width < N_FEATURES; width *= 2",
                                       "width < 1; width *= 2")),
-    ("serial", "four_features", *shuffle_loop("perfect_unshuffle", "width *= 2", "width *= 4")),
+    ("serial", "four_features", *shuffle_loop("perfect_shuffle(corner", "width *= 2", "width *= 4")),
     ("serial", "mixed", "&corners.element[b])[lane]);", "&corners.element[b])[0]);"),
 ]
 
