@@ -414,17 +414,18 @@ __constant int layer_in[MAX_LAYERS] = {LAYER_IN};
 __constant int layer_out[MAX_LAYERS] = {LAYER_OUT};
 __constant int layer_act[MAX_LAYERS] = {LAYER_ACT};
 
-/* out = act(in W^T + b) for FWD_BLOCKS blocks of private activations,
- * FUSED_TILE outputs at a time (the loop of forward_accumulate on private
- * inputs: OpenCL 1.2 has no generic address space to share it); y (real16 [NB][O]) stores it for blocks
- * nb0.. that exist. in, out: real16 [FWD_BLOCKS][MAX_WIDTH] (I, O used);
+/* out = act(in W^T + b) for FWD_BLOCKS blocks of private activations, its
+ * first `computed` of O outputs, FUSED_TILE at a time (the loop of
+ * forward_accumulate on private inputs: OpenCL 1.2 has no generic address
+ * space to share it); y (real16 [NB][O]) stores them for blocks nb0.. that
+ * exist if `store`. in, out: real16 [FWD_BLOCKS][MAX_WIDTH] (I, O used);
  * weight: real [O][I]; bias: real [O]. */
 INLINE void fused_layer(real16 in[FWD_BLOCKS][MAX_WIDTH], int I,
                         __global const real *weight_l, __global const real *bias_l, int O,
-                        int act, real16 out[FWD_BLOCKS][MAX_WIDTH],
-                        __global real16 *y, int nb0, int n)
+                        int computed, int act, real16 out[FWD_BLOCKS][MAX_WIDTH],
+                        __global real16 *y, bool store, int nb0, int n)
 {
-    for (int o0 = 0; o0 < O; o0 += FUSED_TILE) {
+    for (int o0 = 0; o0 < computed; o0 += FUSED_TILE) {
         __global const real *row[FUSED_TILE];
         real16 acc[FWD_BLOCKS][FUSED_TILE];
         UNROLL for (int r = 0; r < FUSED_TILE; ++r) {
@@ -445,16 +446,20 @@ INLINE void fused_layer(real16 in[FWD_BLOCKS][MAX_WIDTH], int I,
         }
         UNROLL for (int b = 0; b < FWD_BLOCKS; ++b)
             UNROLL for (int r = 0; r < FUSED_TILE; ++r)
-                if (o0 + r < O) {
+                if (o0 + r < computed) {
                     const real16 v = zero_padding(activate(acc[b][r], act), nb0 + b, n);
                     out[b][o0 + r] = v;
-                    if (nb0 + b < n_blocks(n))
+                    if (store && nb0 + b < n_blocks(n))
                         y[(nb0 + b) * O + o0 + r] = v;
                 }
     }
 }
 
-/* One work-item: FWD_BLOCKS sample blocks through every layer.
+/* One work-item: FWD_BLOCKS sample blocks through every layer. A pass for
+ * the backward stores every layer's outputs; one for the output alone
+ * (outputs < LAYER_OUT[N_LAYERS - 1], e.g. a density pass reading output 0
+ * only) stores none of the hidden layers' and computes and stores the first
+ * `outputs` of the last layer's (rounded up to FUSED_TILE in the work).
  * x: real16 [NB][N_INPUT]; extra: real16 [NB][LAYER_IN[0] - N_INPUT];
  * wl: real [LAYER_OUT[l]][LAYER_IN[l]]; bl: real [LAYER_OUT[l]];
  * yl: real16 [NB][LAYER_OUT[l]] (layers past N_LAYERS: unused). */
@@ -465,7 +470,7 @@ __kernel void mlp_forward(__global const real16 *x, __global const real16 *extra
                           __global const real *w3, __global const real *b3,
                           __global real16 *y0, __global real16 *y1,
                           __global real16 *y2, __global real16 *y3, int n,
-                          __global const int *limit)
+                          __global const int *limit, const int outputs)
 {
     n = min(n, limit[0]);
     const int nb0 = tail_first_global_id(0) * FWD_BLOCKS, NB = n_blocks(n);
@@ -483,9 +488,13 @@ __kernel void mlp_forward(__global const real16 *x, __global const real16 *extra
         for (int i = 0; i < n_extra; ++i)
             h[0][b][N_INPUT + i] = extra[nb * n_extra + i];
     }
-    UNROLL for (int l = 0; l < N_LAYERS; ++l)
-        fused_layer(h[l % 2], layer_in[l], weight[l], bias[l], layer_out[l], layer_act[l],
-                    h[(l + 1) % 2], y[l], nb0, n);
+    const bool for_backward = outputs >= layer_out[N_LAYERS - 1];
+    UNROLL for (int l = 0; l < N_LAYERS; ++l) {
+        const bool last = l == N_LAYERS - 1;
+        fused_layer(h[l % 2], layer_in[l], weight[l], bias[l], layer_out[l],
+                    last ? min(outputs, layer_out[l]) : layer_out[l], layer_act[l],
+                    h[(l + 1) % 2], y[l], last || for_backward, nb0, n);
+    }
 }
 
 /* Rows of the staged chunk of layer l: its input with the constant-1 row

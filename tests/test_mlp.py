@@ -474,6 +474,53 @@ def test_fused_mlp_without_input_grad(rt, rng):
         np.testing.assert_allclose(a.get(), b.get(), rtol=1e-13, atol=1e-13)
 
 
+def outputs_alone_match(rt, mlp, rng, outputs: int) -> bool:
+    """Whether forward(outputs=k) over activation buffers full of NaN gives
+    the full forward's first k outputs, writes none of the other outputs nor
+    (fused) any hidden activation, and then refuses a backward."""
+    config, n = mlp.config, 70
+    x, extra, _ = (a if a is None else rt.to_device(to_blocked(a))
+                   for a in fused_case_data(rng, config, n, np.float64))
+    want = mlp.forward(x, n, extra=extra).get()
+    for y in mlp._outputs:
+        y.fill(np.nan)
+    got = mlp.forward(x, n, extra=extra, outputs=outputs).get()
+    untouched = [y.get() for y in mlp._outputs[:-1]] if mlp.fused else []
+    with pytest.raises(RuntimeError, match="outputs alone"):
+        mlp.backward(rt.to_device(np.zeros_like(want)), n)
+    return (np.array_equal(got[:, :outputs], want[:, :outputs])
+            and (not mlp.fused or np.isnan(got[:, outputs:]).all())
+            and all(np.isnan(y).all() for y in untouched))
+
+
+@pytest.mark.parametrize("config,n", [case for case in FUSED_CASES if case[0].n_out > 1])
+@pytest.mark.parametrize("fused", [True, False])
+def test_forward_of_some_outputs_alone(rt, rng, config, n, fused):
+    """The density pass's forward (outputs=1) and others: the first outputs
+    of a full forward, exactly (the same sums in the same order), and the
+    per-layer path computing them among all; the next full forward trains."""
+    mlp = MLP(rt, np.float64, config, seed=3, fused=fused)
+    for outputs in sorted({1, config.n_out // 2}):
+        assert outputs_alone_match(rt, mlp, rng, outputs)
+    check_mlp_against_torch(rt, mlp, *fused_case_data(rng, config, n, np.float64), F64_TOL)
+    with pytest.raises(ValueError, match="outputs"):
+        mlp.forward(rt.zeros((1, config.n_in, 16), np.float64), 1,
+                    extra=rt.zeros((1, config.n_extra, 16), np.float64) if config.n_extra
+                    else None, outputs=config.n_out + 1)
+
+
+@pytest.mark.parametrize("old,new", [
+    ("last ? min(outputs, layer_out[l]) : layer_out[l]", "layer_out[l]"),  # computes all
+    ("last || for_backward, nb0, n);", "for_backward, nb0, n);"),          # output unstored
+    ("last || for_backward, nb0, n);", "true, nb0, n);"),                  # hidden stored
+])
+def test_forward_of_outputs_alone_mutations_are_caught(rt, rng, old, new):
+    config = MLPConfig(32, 64, 1, 16)
+    assert outputs_alone_match(rt, MLP(rt, np.float64, config, seed=3), rng, 1)
+    mutant = MLP(rt, np.float64, config, seed=3, source=mutated_source("mlp.cl", old, new))
+    assert not outputs_alone_match(rt, mutant, rng, 1)
+
+
 @pytest.mark.parametrize("config,fusable", [
     (MLPConfig(32, 64, 1, 16), True),
     (MLPConfig(32, 128, 3, 3), True),

@@ -154,8 +154,9 @@ class NGPField:
 
     def density(self, positions, n: int, limit=None, first: int = 0):
         """Density alone of n samples: the hash encoding, the density network
-        and the density activation (the colour network, a third of the
-        field's forward work, is left out).
+        (its output 0, none of its activations stored) and the density
+        activation (the colour network, a third of the field's forward
+        work, is left out).
 
         Args:
             positions: real [NB, 3, 16] blocked, in [-1, 1]^3.
@@ -173,7 +174,7 @@ class NGPField:
         nb = n_blocks(n)
         encoded = self.encoding.forward(positions, self.table, n, limit=limit,
                                         out=self._density_features(first, nb))
-        raw = self.density_net.forward(encoded, n, limit=limit)
+        raw = self.density_net.forward(encoded, n, limit=limit, outputs=1)  # the raw density
         return self.head.forward_density(raw, n, self._sigma[:n], limit=limit)
 
     def _density_features(self, first: int, nb: int):

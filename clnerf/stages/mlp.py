@@ -430,6 +430,7 @@ class MLP:
         self._capacity = 0  # sample blocks the activation buffers hold
         self._x = self._extra = None  # the inputs of the last forward
         self._limit = None  # and its bound
+        self._for_backward = False  # whether it kept every activation for a backward
         if fused is None:
             fused = config.fusable() and FusedMLPKernels.fits(self.rt, self.dtype, config)
         self.fused = FusedMLPKernels(self.rt, self.dtype, config, source) if fused else None
@@ -468,7 +469,7 @@ class MLP:
         self._input_grad = self.rt.empty((nb, self.config.n_in, BLOCK), self.dtype)
         self._capacity = nb
 
-    def forward(self, x, n: int, extra=None, limit=None):
+    def forward(self, x, n: int, extra=None, limit=None, outputs: int | None = None):
         """Network output for n samples.
 
         Args:
@@ -479,18 +480,28 @@ class MLP:
                 encoding). It gets no gradient and must also stay unchanged.
             limit: int32 [1] device bound on n, or None (:meth:`Stage.bound`);
                 :meth:`backward` keeps it.
+            outputs: None for a forward the backward follows; k < n_out for
+                the first k outputs alone, with no backward after it (the
+                fused kernels then compute and store those only, and none of
+                the hidden activations; the per-layer ones still compute
+                everything).
         Returns:
             real [NB, n_out, 16] blocked, owned by the MLP (overwritten by the
-            next forward).
+            next forward); with ``outputs``, only its first rows hold values.
         """
         nb = n_blocks(n)
         self._grow(nb)
         if (extra is None) != (self.config.n_extra == 0):
             raise ValueError(f"MLP: config.n_extra is {self.config.n_extra}, so the extra "
                              f"input must be {'given' if self.config.n_extra else 'None'}")
+        if outputs is not None and not 1 <= outputs <= self.config.n_out:
+            raise ValueError(f"MLP: outputs must be None or in [1, {self.config.n_out}], "
+                             f"got {outputs}")
+        self._for_backward = outputs is None or outputs == self.config.n_out
         self._x, self._extra, self._limit = x, extra, limit
         if self.fused:
-            return self._fused_forward(x, extra, n)
+            return self._fused_forward(x, extra, n, limit, self.config.n_out
+                                       if self._for_backward else outputs)
         h = x
         for index, (layer, w, b, y) in enumerate(zip(self.layers, self.weights, self.biases,
                                                      self._outputs)):
@@ -502,7 +513,7 @@ class MLP:
         """buffers padded to FUSED_MAX_LAYERS with the first (unused by the kernel)."""
         return list(buffers) + [buffers[0]] * (FUSED_MAX_LAYERS - len(buffers))
 
-    def _fused_forward(self, x, extra, n: int):
+    def _fused_forward(self, x, extra, n: int, limit, outputs: int):
         nb = n_blocks(n)
         params = [a for pair in zip(self._padded(self.weights), self._padded(self.biases))
                   for a in pair]
@@ -513,7 +524,7 @@ class MLP:
                        # w_l: real [n_out_l][n_in_l]; b_l: real [n_out_l], layers 0..3
                        *params,
                        # y_l: real16 [NB][n_out_l], layers 0..3; limit: int32 [1]
-                       *self._padded(self._outputs), n, self.fused.bound(self._limit))
+                       *self._padded(self._outputs), n, self.fused.bound(limit), outputs)
         return self._outputs[-1][:nb]
 
     def _skip_input(self, index: int):
@@ -534,6 +545,9 @@ class MLP:
         Returns:
             dL/dx real [NB, n_in, 16] blocked (owned by the MLP), or None.
         """
+        if not self._for_backward:
+            raise RuntimeError("MLP.backward: the last forward computed some outputs alone "
+                               "(forward(outputs=k)) and kept nothing for a backward")
         nb = n_blocks(n)
         x = self._x
         input_grad = self._input_grad[:nb] if need_dx else None
