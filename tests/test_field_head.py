@@ -139,12 +139,16 @@ def test_bad_input_is_refused(rt):
     ("trunc_exp", "exp(clamp_above(x, (real)EXP_GRAD_MAX))", "exp(x)"),  # gradient unclamped
     ("trunc_exp", "exp(clamp_above(x, (real)EXP_MAX))",
      "exp(clamp_above(x, (real)EXP_GRAD_MAX))"),
-    ("softplus", "log1p(exp(-fabs(x))) + clamp_below_zero(x)", "log1p(exp(-fabs(x)))"),
-    ("relu", "select((real16)(0), (real16)(1), x > 0)", "(real16)(1)"),  # relu gradient
+    ("softplus", "log1p(exp(-magnitude(x))) + clamp_below_zero(x)",
+     "log1p(exp(-magnitude(x)))"),
+    ("relu", "x > 0 ? (real16)(1) : (real16)(0)", "(real16)(1)"),  # relu gradient
     ("relu", "density_grad(x + density_bias)", "density_grad(x)"),  # bias dropped
-    ("relu", "vstore16(select((real16)(0), dy, lane < count),", "vstore16(dy,"),  # padding unmasked
+    ("relu", "d_raw_colour[at] = lane < count ? dy : (real16)(0);",
+     "d_raw_colour[at] = dy;"),  # padding unmasked
+    ("relu", "in[14 * stride], in[15 * stride]);", "in[14 * stride], in[14 * stride]);"),
+    ("relu", "lanes[l] = in[stride * l];", "lanes[l] = in[0];"),  # a partial block's lanes
 ], ids=["colour-index", "sigmoid-grad", "grad-clamp", "forward-clamp", "softplus",
-        "relu-grad", "backward-bias", "padding"])
+        "relu-grad", "backward-bias", "padding", "whole-block-lanes", "partial-block-lanes"])
 def test_broken_kernel_is_caught(rt, rng, density, old, new):
     source = mutated_source("field_head.cl", old, new)
     broken = FieldHead(rt, "double", density=density, density_bias=0.5, source=source)
@@ -152,6 +156,35 @@ def test_broken_kernel_is_caught(rt, rng, density, old, new):
     with np.errstate(all="ignore"):
         errors = head_errors(broken, raw_rows, rng)
     assert not max(errors.values()) <= 1e-3, "the broken kernel went unnoticed"
+
+
+def padding_gradients_are_zero(stage, rt, rng) -> bool:
+    """Whether both backwards write exact zeros into the padding lanes of
+    the last block (and nothing else there) when the raw outputs hold NaN
+    in them, as lanes past a device bound may (common.h, "Bounded kernels")."""
+    n = 37
+    raw = to_blocked(rng.normal(size=(n, 4)))
+    raw[-1, :, n % 16:] = np.nan
+    dsigma = rt.to_device(rng.normal(size=n))
+    drgb = rt.to_device(rng.normal(size=(n, 3)))
+    d_raw = rt.to_device(np.full_like(raw, 7.0))
+    raw = rt.to_device(raw)
+    stage.backward_colour(raw, drgb, d_raw)
+    stage.backward_density(raw, dsigma, d_raw)
+    padding = d_raw.get()[-1, :, n % 16:]
+    return bool(np.all(padding == 0))
+
+
+@pytest.mark.parametrize("old,new", [
+    ("dx = lane < count ? dx : (real16)(0);", ""),
+    ("d_raw_colour[at] = lane < count ? dy : (real16)(0);", "d_raw_colour[at] = dy;"),
+])
+def test_padding_lanes_get_zero_gradients_whatever_they_hold(rt, rng, old, new):
+    assert padding_gradients_are_zero(FieldHead(rt, "double", density="softplus"), rt, rng)
+    broken = FieldHead(rt, "double", density="softplus",
+                       source=mutated_source("field_head.cl", old, new))
+    with np.errstate(all="ignore"):
+        assert not padding_gradients_are_zero(broken, rt, rng)
 
 
 def test_separate_density_and_colour_buffers_match_the_packed_layout(rt, dtype, rng):
