@@ -170,6 +170,23 @@ __kernel void stratified_samples(const int n_rays, const int n_samples,
         t_ends[s - 1] = edge;
 }
 
+/* fmin and fmax (a NaN operand is dropped), fabs, ceil to an int (of a
+ * value in int range) and |y|_inf, with comparisons and a truncating
+ * conversion: PoCL 3.0 calls the builtins out of line (per candidate in the
+ * contracted march), and the calls keep its vectorizer off a kernel. */
+inline real min_of_numbers(real a, real b) { return b < a || a != a ? b : a; }
+inline real max_of_numbers(real a, real b) { return b > a || a != a ? b : a; }
+inline real magnitude(real x) { return x < 0 ? -x : x; }
+inline int ceil_to_int(real v)
+{
+    const int t = (int)v; /* truncated: ceil(v) for v <= 0, floor(v) above */
+    return (real)t < v ? t + 1 : t;
+}
+inline real inf_norm(real3 y)
+{
+    return max_of_numbers(max_of_numbers(magnitude(y.x), magnitude(y.y)), magnitude(y.z));
+}
+
 /* ---- scene contraction (built with -DSCENE_CONTRACTION) ------------------------
  *
  * For scenes without bounds (a real capture's background), world points
@@ -186,7 +203,7 @@ inline real3 field_coordinates(real3 x, real3 centre, real3 scale)
 {
     const real3 y = (x - centre) * scale;
 #ifdef SCENE_CONTRACTION
-    const real n = fmax(fmax(fabs(y.x), fabs(y.y)), fabs(y.z));
+    const real n = inf_norm(y);
     return (n <= 1 ? y : ((real)2 - (real)1 / n) * (y / n)) * (real)0.5;
 #else
     return y;
@@ -296,15 +313,15 @@ inline Ray make_ray(real3 o, real3 d)
  * before the first candidate whose midpoint is past the block's exit t_exit
  * (or past t_far), and at least k + 1. t_exit is the nearest crossing of the
  * block's three faces ahead: (face - o) / d, +inf where d = 0 (a NaN of
- * 0 * inf, a ray on a face it runs along, is dropped by fmin). */
+ * 0 * inf, a ray on a face it runs along, is dropped by the minimum). */
 inline int skip_empty_block(int k, int3 block, const Ray* ray, real t0, real t_far,
                             const March* m)
 {
     const real3 corner = (real3)((real)block.x, (real)block.y, (real)block.z) + ray->ahead;
     const real3 t = (m->box_min + corner * m->block_size - ray->o) * ray->inv_d;
-    const real t_exit = fmin(fmin(fmin(t.x, t.y), t.z), t_far);
-    const real first_past = ceil((t_exit - t0) * m->inv_step - (real)0.5);
-    return max(k + 1, (int)first_past - 1);
+    const real t_exit = min_of_numbers(min_of_numbers(min_of_numbers(t.x, t.y), t.z), t_far);
+    const int past = ceil_to_int((t_exit - t0) * m->inv_step - (real)0.5) - 1;
+    return past > k + 1 ? past : k + 1;
 }
 
 /* A kept sample [t_start, t_end] of ray `index` goes to `slot` of t_starts,
@@ -332,8 +349,8 @@ inline void clip_slab(real o, real d, real inv_d, real lo, real hi, real* t_in, 
         return;
     }
     const real ta = (lo - o) * inv_d, tb = (hi - o) * inv_d;
-    *t_in = fmax(*t_in, fmin(ta, tb));
-    *t_out = fmin(*t_out, fmax(ta, tb));
+    *t_in = max_of_numbers(*t_in, min_of_numbers(ta, tb));
+    *t_out = min_of_numbers(*t_out, max_of_numbers(ta, tb));
 }
 
 /* The span (t_in, t_out) of the ray inside the world box of the occupied
@@ -375,8 +392,8 @@ inline real2 occupied_span(const Ray* ray, const March* m, __global const int* b
  * 1 / (2 scale far_step). */
 inline real contracted_step(real3 y, const March* m)
 {
-    const real n = fmax(fmax(fabs(y.x), fabs(y.y)), fabs(y.z));
-    return n > 1 ? fmax(m->step, n * n * m->far_step) : m->step;
+    const real n = inf_norm(y);
+    return n > 1 ? max_of_numbers(m->step, n * n * m->far_step) : m->step;
 }
 #endif
 
@@ -433,15 +450,19 @@ inline int march_ray(int index, const Ray* ray, real t0, real t_far, int max_kep
         t_start = t_end;
     }
 #else
-    /* Candidate k ends at t0 + (k + 1) step: those below k_first end a step
-     * or more before the span, those ending past t_stop start past it. */
+    /* Candidate k ends at t0 + (k + 1) step: those below k_first =
+     * floor(steps_before) - 1 end a step or more before the span (k_first
+     * capped at 2^30 - 1, and at least 0), those ending past t_stop start
+     * past it. */
     const real2 span = occupied_span(ray, m, occupied_box);
     if (!(span.s0 <= span.s1))
         return 0;
-    const real k_first = floor((span.s0 - t0) * m->inv_step) - 1;
-    const real t_stop = fmin(t_far, span.s1 + m->step);
+    const real steps_before = (span.s0 - t0) * m->inv_step;
+    const int k_first = steps_before >= 1
+                        ? (int)min_of_numbers(steps_before, (real)(1 << 30)) - 1 : 0;
+    const real t_stop = min_of_numbers(t_far, span.s1 + m->step);
     int3 skipped = (int3)(-1);
-    for (int k = k_first > 0 ? (int)fmin(k_first, (real)(1 << 30)) : 0; kept < max_kept;) {
+    for (int k = k_first; kept < max_kept;) {
         const real t_start = t0 + (real)k * m->step;
         const real t_end = t0 + (real)(k + 1) * m->step;
         if (!(t_end <= t_stop))

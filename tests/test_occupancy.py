@@ -504,15 +504,25 @@ def test_training_through_the_grid_reduces_the_loss(rt):
 # -- mutations ------------------------------------------------------------------------
 
 
-def march_matches(rt, sampler, rng, confined=False) -> bool:
+def march_matches(rt, sampler, rng, confined=False, axis_rays=False) -> bool:
     """The march against the reference, in clustered occupancy or in a
-    fully occupied box of cells (rays clipped to a box beyond the grid's)."""
+    fully occupied box of cells (rays clipped to a box beyond the grid's);
+    with ``axis_rays``, directions with one or two zero components (infinite
+    slab and block-face distances) and origins on cell faces along them."""
     resolution = 30
     occupied = (confined_occupancy(rng, resolution, 1.0)[0] if confined
                 else clustered_occupancy(rng, resolution))
     clip_box = (-3.0, -2.0, -1.5, 2.5, 2.0, 3.0) if confined else None
     grid = grid_with(rt, np.float64, occupied, resolution)
     origins, directions = random_rays(rng, 200, np.float64)
+    if axis_rays:
+        lo, hi = np.asarray(BOX[:3]), np.asarray(BOX[3:])
+        for axes, rows in (((0,), slice(0, None, 2)), ((1, 2), slice(1, None, 4))):
+            for axis in axes:
+                directions[rows, axis] = 0
+                cells = rng.integers(0, resolution + 1, origins[rows].shape[0])
+                origins[rows, axis] = lo[axis] + cells * (hi[axis] - lo[axis]) / resolution
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
     (t_near, t_far), got = device_march(rt, sampler, origins, directions, grid, 0.02,
                                         jitter=False, clip_box=clip_box)
     want = reference_march(origins, directions, t_near, t_far, occupied, BOX, resolution,
@@ -520,8 +530,13 @@ def march_matches(rt, sampler, rng, confined=False) -> bool:
     return all(np.array_equal(a, b) for a, b in zip(got, want))
 
 
+@pytest.mark.parametrize("confined", [False, True])
+def test_march_of_rays_along_axes_matches_reference(rt, rng, confined):
+    assert march_matches(rt, Sampler(rt, np.float64), rng, confined, axis_rays=True)
+
+
 @pytest.mark.parametrize("old,new", [
-    ("(int)first_past - 1", "(int)first_past + 1"),        # jumps too far
+    ("(real)0.5) - 1;\n    return past", "(real)0.5) + 1;\n    return past"),  # jumps too far
     ("((t_start + t_end) * (real)0.5)", "(t_start)"),      # cell of the wrong point
     ("(real)block.y, (real)block.z) + ray->ahead",
      "(real)block.x, (real)block.z) + ray->ahead"),        # wrong face of a block
@@ -534,7 +549,7 @@ def test_march_mutations_are_caught(rt, rng, old, new):
 
 @pytest.mark.parametrize("old,new", [
     ("span.s1 + m->step", "span.s1"),                                # stops too early
-    ("* m->inv_step) - 1", "* m->inv_step) + 1"),                   # starts too late
+    ("(real)(1 << 30)) - 1 : 0;", "(real)(1 << 30)) + 1 : 0;"),      # starts too late
     ("end.y < g ? hi.y : INFINITY", "hi.y"),                         # no clamped cells beyond
     ("first.z > 0 ? lo.z : -INFINITY", "lo.z"),                      # ... on either side
     ("(real)box[0], (real)box[1]", "(real)box[1], (real)box[0]"),  # box axes swapped
@@ -685,7 +700,8 @@ def contracted_march_matches(rt, source, rng) -> bool:
 
 @pytest.mark.parametrize("old,new", [
     ("((real)2 - (real)1 / n) * (y / n)", "((real)2 - n) * (y / n)"),  # wrong contraction
-    ("fmax(m->step, n * n * m->far_step)", "fmax(m->step, n * m->far_step)"),  # far steps
+    ("max_of_numbers(m->step, n * n * m->far_step)",
+     "max_of_numbers(m->step, n * m->far_step)"),  # far steps
     ("grid_cell((f + (real)1) * half_cells", "grid_cell(f * half_cells"),  # cell of the wrong point
 ])
 def test_contracted_march_mutations_are_caught(rt, rng, old, new):
