@@ -52,15 +52,15 @@ times the whole serial backward.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
 import pyopencl as cl
-import pyopencl.cltypes as cltypes
 
 from .blocked import BLOCK, n_blocks
 from .buffers import output
-from .stage import Stage
+from .stage import Stage, vector_argument
 
 FORWARD_LOCAL = (16, 1)  # (sample blocks, levels) per work-group; fixed: no recompiles
 ATOMIC_LOCAL = (16, 1)   # work-items per group of the atomic backward
@@ -136,8 +136,9 @@ class HashEncodingConfig:
         """First table row of each level."""
         return [sum(self.level_rows[:level]) for level in range(self.n_levels)]
 
-    @property
+    @functools.cached_property
     def n_rows(self) -> int:
+        """Rows of the table (cached: every launch checks the table's shape)."""
         return sum(self.level_rows)
 
     @property
@@ -262,8 +263,8 @@ class HashEncoding(Stage):
             sizes = [y_from.shape[0] * BLOCK for _, y_from in chosen] + [0] * unused
             buffers = [y_from for _, y_from in chosen] + [y] * unused
             self.rt.launch(self._gather_kernel, blocks, GATHER_LOCAL, np.int32(n_samples),
-                           sources, count, cltypes.make_int4(*firsts),
-                           cltypes.make_int4(*sizes), *buffers, y)
+                           sources, count, vector_argument("int4", firsts),
+                           vector_argument("int4", sizes), *buffers, y)
         return y
 
     def backward(self, x, dy, n_samples: int, out=None, limit=None):

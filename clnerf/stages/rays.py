@@ -20,11 +20,10 @@ Every method only enqueues work and accepts preallocated outputs (``out=``).
 from __future__ import annotations
 
 import numpy as np
-import pyopencl.cltypes as cltypes
 
 from ..data.lens import COEFFICIENTS, LENS_ITERATIONS, LENS_MODELS, PINHOLE
 from .buffers import output
-from .stage import Stage
+from .stage import Stage, vector_argument
 
 LOCAL_SIZE = 64  # work-group size of every kernel here (fixed: no recompiles)
 
@@ -32,13 +31,12 @@ LOCAL_SIZE = 64  # work-group size of every kernel here (fixed: no recompiles)
 def philox_key(seed: int):
     """The Philox key (two 32-bit words, low word first) of a 64-bit seed."""
     seed = int(seed) & 0xFFFF_FFFF_FFFF_FFFF
-    return cltypes.make_uint2(seed & 0xFFFF_FFFF, seed >> 32)
+    return vector_argument("uint2", (seed & 0xFFFF_FFFF, seed >> 32))
 
 
 def real3(values, real: str):
     """A ``real3`` kernel argument from three numbers."""
-    make = cltypes.make_double3 if real == "double" else cltypes.make_float3
-    return make(*(float(v) for v in values))
+    return vector_argument(f"{real}3", (float(v) for v in values))
 
 
 def check_int32(**arrays):

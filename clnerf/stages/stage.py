@@ -10,8 +10,19 @@ float64 for checking against the torch reference.
 from __future__ import annotations
 
 import numpy as np
+import pyopencl.cltypes as cltypes
 
 from ..runtime import Runtime, get_runtime, np_real, read_kernel_source, real_name
+
+
+def vector_argument(type_name: str, values):
+    """An OpenCL vector kernel argument (``type_name`` e.g. "int4",
+    "float3", "uint2") from its components, as cltypes.make_<type> gives
+    it, but built directly: those go through eval, ~22 us a call against
+    ~1 us, several times a training step."""
+    dtype = getattr(cltypes, type_name)
+    values = tuple(values)
+    return np.array(values + (0,) * (len(dtype.names) - len(values)), dtype=dtype)
 
 
 class Stage:
