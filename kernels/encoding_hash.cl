@@ -120,7 +120,8 @@ typedef CLNERF_CAT(REAL, N_FEATURES) real_row;
  * is real_row l of the array. The inverse (out[i] = in[2 i], out[i + 8 F]
  * = in[2 i + 1]) rotates them right: log2 F of those turn lane-major rows
  * back into feature-major vectors. Component lists compile to one
- * vpermt2ps per output vector. */
+ * vpermt2ps per output vector (and .even/.odd, the same shuffles, crash
+ * Oclgrind 21.10). */
 INLINE void perfect_shuffle(real16 v[N_FEATURES], const bool inverse)
 {
     real16 in[N_FEATURES];
@@ -131,8 +132,10 @@ INLINE void perfect_shuffle(real16 v[N_FEATURES], const bool inverse)
     for (int j = 0; j < N_FEATURES / 2; ++j) {
         if (inverse) {
             const real16 a = in[2 * j], b = in[2 * j + 1];
-            v[j] = (real16)(a.even, b.even);
-            v[j + N_FEATURES / 2] = (real16)(a.odd, b.odd);
+            v[j] = (real16)(a.s0, a.s2, a.s4, a.s6, a.s8, a.sa, a.sc, a.se,
+                            b.s0, b.s2, b.s4, b.s6, b.s8, b.sa, b.sc, b.se);
+            v[j + N_FEATURES / 2] = (real16)(a.s1, a.s3, a.s5, a.s7, a.s9, a.sb, a.sd, a.sf,
+                                             b.s1, b.s3, b.s5, b.s7, b.s9, b.sb, b.sd, b.sf);
         } else {
             const real16 a = in[j], b = in[j + N_FEATURES / 2];
             v[2 * j] = (real16)(a.s0, b.s0, a.s1, b.s1, a.s2, b.s2, a.s3, b.s3,
@@ -397,14 +400,21 @@ __kernel void hash_encode_gather(const int n_samples,
     __global const real* const parts[GATHER_PARTS] = {part_0, part_1, part_2, part_3};
     const int first[GATHER_PARTS] = {firsts.s0, firsts.s1, firsts.s2, firsts.s3};
     const int n_from[GATHER_PARTS] = {n_froms.s0, n_froms.s1, n_froms.s2, n_froms.s3};
-    /* lane l reads from[l][f BLOCK] for feature f: a part's element, or its
-     * own element of y (kept, or zeroed after the read) */
-    __global const real* from[BLOCK];
     __global real16* const out = y + block * N_OUTPUTS;
+    if (block * BLOCK >= n_kept) {
+#pragma unroll
+        for (int f = 0; f < N_OUTPUTS; ++f)
+            out[f] = (real16)0;
+        return;
+    }
+    /* lane l reads from[l][f BLOCK] for feature f: a part's element, or its
+     * own element of y (kept as it was), or past count lane 0's (zeroed after
+     * the read: nothing is read that may be unwritten) */
+    __global const real* from[BLOCK];
 #pragma unroll
     for (int lane = 0; lane < BLOCK; ++lane) {
         const int s = block * BLOCK + lane;
-        from[lane] = (__global const real*)out + lane;
+        from[lane] = lane > 0 && s >= n_kept ? from[0] : (__global const real*)out + lane;
         if (s >= n_kept)
             continue;
         const int slot = sources[s];
