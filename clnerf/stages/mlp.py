@@ -480,11 +480,11 @@ class MLP:
                 encoding). It gets no gradient and must also stay unchanged.
             limit: int32 [1] device bound on n, or None (:meth:`Stage.bound`);
                 :meth:`backward` keeps it.
-            outputs: None for a forward the backward follows; k < n_out for
-                the first k outputs alone, with no backward after it (the
-                fused kernels then compute and store those only, and none of
-                the hidden activations; the per-layer ones still compute
-                everything).
+            outputs: None (or n_out) for a forward the backward follows;
+                k < n_out for the first k outputs alone, with no backward
+                after it (the fused kernels then compute and store those
+                only, and none of the hidden activations; the per-layer ones
+                still compute everything).
         Returns:
             real [NB, n_out, 16] blocked, owned by the MLP (overwritten by the
             next forward); with ``outputs``, only its first rows hold values.
