@@ -49,11 +49,13 @@ __constant int level_hashed[N_LEVELS] = {LEVEL_HASHED};
 #define INLINE inline __attribute__((always_inline))
 
 /* The eight corners of each lane's cell on one level: the index of the
- * corner row's first table element (row F) and the trilinear weight;
- * corner b = bx + 2 by + 4 bz. */
+ * corner row's first table element (row F) and the trilinear weight,
+ * corner b = bx + 2 by + 4 bz; and the weights' per-axis factors,
+ * axis_weight[axis][side] (1 - w, w). */
 typedef struct {
     uint16 element[8];
     real16 weight[8];
+    real16 axis_weight[3][2];
 } cell_corners;
 
 /* Lower vertex c of the cell holding coordinate x (in [-1, 1]) on a grid of
@@ -93,8 +95,8 @@ INLINE void level_corners(__global const real16* x, int block, int level,
         const uint16 cell = grid_cell(x[block * 3 + axis], resolution, &fraction);
         term[axis][0] = cell * multiplier[axis];
         term[axis][1] = term[axis][0] + multiplier[axis];
-        weight[axis][0] = (real)1 - fraction;
-        weight[axis][1] = fraction;
+        weight[axis][0] = corners->axis_weight[axis][0] = (real)1 - fraction;
+        weight[axis][1] = corners->axis_weight[axis][1] = fraction;
     }
 #pragma unroll
     for (int b = 0; b < 8; ++b) {
@@ -145,6 +147,45 @@ INLINE void perfect_shuffle(real16 v[N_FEATURES], const bool inverse)
         }
     }
 }
+
+/* The log2 F shuffles between feature-major [F][16] and lane-major [16][F]. */
+INLINE void to_lane_major(real16 v[N_FEATURES])
+{
+#pragma unroll
+    for (int width = 1; width < N_FEATURES; width *= 2)
+        perfect_shuffle(v, false);
+}
+
+INLINE void to_feature_major(real16 v[N_FEATURES])
+{
+#pragma unroll
+    for (int width = 1; width < N_FEATURES; width *= 2)
+        perfect_shuffle(v, true);
+}
+
+/* Each corner's weight repeated over the F features of a row, lane-major
+ * like the rows (lane l's weight at l F .. l F + F - 1 of the F vectors).
+ * The products are corners.weight's own (the same factors in the same
+ * order). */
+INLINE void row_weights(const cell_corners* corners, real16 weight[8][N_FEATURES])
+{
+    real16 axis_weight[3][2][N_FEATURES];
+#pragma unroll
+    for (int axis = 0; axis < 3; ++axis)
+#pragma unroll
+        for (int side = 0; side < 2; ++side) {
+#pragma unroll
+            for (int f = 0; f < N_FEATURES; ++f)
+                axis_weight[axis][side][f] = corners->axis_weight[axis][side];
+            to_lane_major(axis_weight[axis][side]);
+        }
+#pragma unroll
+    for (int b = 0; b < 8; ++b)
+#pragma unroll
+        for (int f = 0; f < N_FEATURES; ++f)
+            weight[b][f] = axis_weight[0][b & 1][f] * axis_weight[1][(b >> 1) & 1][f] *
+                           axis_weight[2][b >> 2][f];
+}
 #else
 #define ROW_VECTORS 0
 #endif
@@ -176,6 +217,56 @@ INLINE real16 gather16(__global const real* table, uint16 e)
 }
 #endif
 
+/* feature[0..F) = the block's features on one level, feature-major [F][16]:
+ * a feature of 16 lanes at a time, gathered. */
+INLINE void gathered_features(const cell_corners* corners, __global const real* table,
+                              real16 feature[N_FEATURES])
+{
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f)
+        feature[f] = 0;
+#pragma unroll
+    for (int b = 0; b < 8; ++b) {
+        real16 corner[N_FEATURES];  /* corner b's features: [F][16] */
+#pragma unroll
+        for (int f = 0; f < N_FEATURES; ++f)
+            corner[f] = gather16(table + f, corners->element[b]);
+#pragma unroll
+        for (int f = 0; f < N_FEATURES; ++f)
+            feature[f] += corners->weight[b] * corner[f];
+    }
+}
+
+#if ROW_VECTORS
+/* The same from a real_row a lane and corner: the rows are weighted
+ * (row_weights) and summed lane-major [16][F] as they are read, and the
+ * sums turned feature-major once, instead of every corner's rows (75k
+ * samples, L = 16, T = 17, alone on two cores: 6.04-6.73 against 6.54-8.00
+ * ms). Each value's products and sums are the same as gathered, in the same
+ * order: the same bits. */
+INLINE void row_features(const cell_corners* corners, __global const real* table,
+                         real16 feature[N_FEATURES])
+{
+    real16 weight[8][N_FEATURES];
+    row_weights(corners, weight);
+#pragma unroll
+    for (int f = 0; f < N_FEATURES; ++f)
+        feature[f] = 0;
+#pragma unroll
+    for (int b = 0; b < 8; ++b) {
+        real16 corner[N_FEATURES];  /* corner b's rows: [16][F] */
+#pragma unroll
+        for (int lane = 0; lane < BLOCK; ++lane)
+            ((real_row*)corner)[lane] = *(__global const real_row*)(
+                table + ((const uint*)&corners->element[b])[lane]);
+#pragma unroll
+        for (int f = 0; f < N_FEATURES; ++f)
+            feature[f] += weight[b][f] * corner[f];
+    }
+    to_feature_major(feature);
+}
+#endif
+
 /* Global range (NB, L): work-item (block, level). Padding lanes give 0.
  * Bounded by limit (int32 [1]; common.h, "Bounded kernels"). A corner's
  * rows are read one real_row a lane where F allows (half the loads and
@@ -196,29 +287,11 @@ __kernel void hash_encode_forward(int n_samples, __global const int* restrict li
     level_corners(x, block, level, &corners);
     const lane_mask valid = sample_lanes(block, n_samples);
     real16 feature[N_FEATURES];
-#pragma unroll
-    for (int f = 0; f < N_FEATURES; ++f)
-        feature[f] = 0;
-#pragma unroll
-    for (int b = 0; b < 8; ++b) {
-        real16 corner[N_FEATURES];  /* corner b's features: [F][16] */
 #if ROW_VECTORS && !GATHER_INSTRUCTION
-#pragma unroll
-        for (int lane = 0; lane < BLOCK; ++lane)
-            ((real_row*)corner)[lane] = *(__global const real_row*)(
-                table + ((const uint*)&corners.element[b])[lane]);
-#pragma unroll
-        for (int width = 1; width < N_FEATURES; width *= 2)
-            perfect_shuffle(corner, true);
+    row_features(&corners, table, feature);
 #else
-#pragma unroll
-        for (int f = 0; f < N_FEATURES; ++f)
-            corner[f] = gather16(table + f, corners.element[b]);
+    gathered_features(&corners, table, feature);
 #endif
-#pragma unroll
-        for (int f = 0; f < N_FEATURES; ++f)
-            feature[f] += corners.weight[b] * corner[f];
-    }
 #pragma unroll
     for (int f = 0; f < N_FEATURES; ++f)
         y[block * N_OUTPUTS + level * N_FEATURES + f] = valid ? feature[f] : (real16)0;
@@ -299,9 +372,7 @@ INLINE void accumulate_block(__global const real16* x, __global const real16* dy
         for (int f = 0; f < N_FEATURES; ++f)
             value[b][f] = corners.weight[b] * dy_level[f];
 #if ADD_ROWS
-#pragma unroll
-        for (int width = 1; width < N_FEATURES; width *= 2)
-            perfect_shuffle(value[b], false);
+        to_lane_major(value[b]);
 #endif
     }
     for (int lane = 0; lane < n_lanes; ++lane) {

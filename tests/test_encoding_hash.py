@@ -486,27 +486,30 @@ FEATURE_OFFSET = ("add_to_table(grad_table + row_start + f,",
 GATHER_OFFSET = ("corner[f] = gather16(table + f,", "corner[f] = gather16(table,")
 
 
-def shuffle_loop(shuffle: str, old: str, new: str) -> tuple[str, str]:
-    """A mutation of the loop that applies ``shuffle`` log2 F times."""
-    line = f"width *= 2)\n            {shuffle}"
-    return line.replace("width *= 2", old), line.replace("width *= 2", new)
-
+# The layout turns between feature-major and lane-major values (log2 F
+# perfect shuffles each): once instead of twice for F = 4, and each one
+# left out for F = 2.
+TO_LANE_MAJOR_ONCE = ("width *= 2)\n        perfect_shuffle(v, false);",
+                      "width *= 4)\n        perfect_shuffle(v, false);")
+TO_FEATURE_MAJOR_ONCE = ("width *= 2)\n        perfect_shuffle(v, true);",
+                         "width *= 4)\n        perfect_shuffle(v, true);")
 
 # (accumulate, config, old, new): each path, where it runs. Feature by feature:
 # the atomic backward and the serial one for F = 3, the forward for F = 3; row
-# vectors: the forward and the serial backward for F = 2 (rows left unshuffled)
-# and F = 4 (shuffled once, not twice), the forward's lanes' rows.
+# vectors: the forward (its weights spread over the rows, its sums turned
+# back) and the serial backward (its values turned), F = 2 with a turn left
+# out and F = 4 turned once, not twice; the forward's lanes' rows.
 PATH_MUTATIONS = [
     ("atomic", "mixed", *FEATURE_OFFSET),
     ("serial", "three_features", *FEATURE_OFFSET),
     ("serial", "three_features", *GATHER_OFFSET),
-    ("serial", "mixed", *shuffle_loop("perfect_shuffle(value[b]", "width < N_FEATURES; width *= 2",
-                                      "width < 1; width *= 2")),
-    ("serial", "four_features", *shuffle_loop("perfect_shuffle(value[b]", "width *= 2", "width *= 4")),
-    ("atomic", "mixed", *shuffle_loop("perfect_shuffle(corner", "width < N_FEATURES; width *= 2",
-                                      "width < 1; width *= 2")),
-    ("serial", "four_features", *shuffle_loop("perfect_shuffle(corner", "width *= 2", "width *= 4")),
-    ("serial", "mixed", "&corners.element[b])[lane]);", "&corners.element[b])[0]);"),
+    ("serial", "mixed", "to_lane_major(value[b]);", ";"),
+    ("atomic", "mixed", "to_feature_major(feature);", ";"),
+    ("atomic", "mixed", "to_lane_major(axis_weight[axis][side]);", ";"),
+    ("serial", "four_features", *TO_LANE_MAJOR_ONCE),
+    ("atomic", "four_features", *TO_LANE_MAJOR_ONCE),
+    ("atomic", "four_features", *TO_FEATURE_MAJOR_ONCE),
+    ("serial", "mixed", "&corners->element[b])[lane]);", "&corners->element[b])[0]);"),
 ]
 
 
