@@ -273,6 +273,34 @@ def _build_log(program, device) -> str:
         return ""
 
 
+class DeviceArray(cla.Array):
+    """A pyopencl Array whose leading slices ``a[:n]`` are cheap views.
+
+    A training step takes some forty views of the first n entries of its
+    preallocated buffers. pyopencl's general ``__getitem__`` re-derives
+    shape, size and strides through numpy, ~20 us a view: ~1 ms of host
+    time a step, taken from the two cores the kernels run on. The first n
+    entries along axis 0 are the same buffer at the same offset with the
+    same strides and a shorter first axis, which the constructor's fast
+    path builds in ~2 us. Every other index goes to pyopencl.
+    """
+
+    def __getitem__(self, index):
+        if (type(index) is slice and index.start is None and index.step is None
+                and isinstance(index.stop, (int, np.integer)) and index.stop >= 0 and self.shape):
+            n = min(int(index.stop), self.shape[0])
+            inner = self.size // self.shape[0] if self.shape[0] else math.prod(self.shape[1:])
+            return DeviceArray(None, (n,) + self.shape[1:], self.dtype, data=self.base_data,
+                               offset=self.offset, strides=self.strides, _fast=True,
+                               _size=n * inner, _context=self.context, _queue=self.queue)
+        return super().__getitem__(index)
+
+
+def _sizes(size) -> tuple:
+    """A launch size (an int or a sequence of them) as a tuple."""
+    return (size,) if isinstance(size, (int, np.integer)) else tuple(size)
+
+
 def _kernel_arg(value):
     if isinstance(value, cla.Array):
         if value.offset:
@@ -306,6 +334,7 @@ class Runtime:
         self._kernels: dict[tuple, cl.Kernel] = {}
         self._typed: set = set()  # kernels whose scalar argument types are declared
         self._group_limits: dict = {}  # kernel: the most work-items of one of its groups
+        self._checked_groups: set = set()  # (kernel, local size) pairs within its group limit
         self.builds = 0  # number of programs actually compiled (for tests)
         self.build_logs: dict[tuple, str] = {}  # (filename, options): the driver's build log
 
@@ -385,15 +414,17 @@ class Runtime:
         Python ints are passed as int32; float scalars must be given as numpy
         scalars of the kernel's real type (e.g. ``self.dtype.type(x)``).
         """
-        gs = (global_size,) if np.isscalar(global_size) else tuple(global_size)
+        gs = _sizes(global_size)
         if local_size is not None:
-            ls = (local_size,) if np.isscalar(local_size) else tuple(local_size)
+            ls = _sizes(local_size)
             gs = tuple(max(l, -(-g // l) * l) for g, l in zip(gs, ls))
-            if math.prod(ls) > self._group_limit(kernel):
-                raise DeviceError(
-                    f"kernel {kernel.function_name} runs work-groups of {math.prod(ls)} "
-                    f"work-items; {self.device.name.strip()} allows it at most "
-                    f"{self._group_limit(kernel)}")
+            if (kernel, ls) not in self._checked_groups:
+                if math.prod(ls) > self._group_limit(kernel):
+                    raise DeviceError(
+                        f"kernel {kernel.function_name} runs work-groups of {math.prod(ls)} "
+                        f"work-items; {self.device.name.strip()} allows it at most "
+                        f"{self._group_limit(kernel)}")
+                self._checked_groups.add((kernel, ls))
         else:
             ls = None
             gs = tuple(max(1, g) for g in gs)
@@ -416,13 +447,13 @@ class Runtime:
         return limit
 
     # -- buffers ------------------------------------------------------------
-    def empty(self, shape, dtype) -> cla.Array:
+    def empty(self, shape, dtype) -> DeviceArray:
         shape = (shape,) if np.isscalar(shape) else tuple(shape)
         # Zero-size buffers are illegal in OpenCL; keep one element behind them.
         if int(np.prod(shape)) == 0:
             one = cl.Buffer(self.context, cl.mem_flags.READ_WRITE, np.dtype(dtype).itemsize)
-            return cla.Array(self.queue, shape, dtype, data=one)
-        return cla.empty(self.queue, shape, dtype)
+            return DeviceArray(self.queue, shape, dtype, data=one)
+        return DeviceArray(self.queue, shape, dtype)
 
     def zeros(self, shape, dtype) -> cla.Array:
         return self.clear(self.empty(shape, dtype))
@@ -441,11 +472,12 @@ class Runtime:
                                    array.offset, array.nbytes)
         return array
 
-    def to_device(self, array) -> cla.Array:
+    def to_device(self, array) -> DeviceArray:
         array = np.ascontiguousarray(array)
-        if array.size == 0:
-            return self.empty(array.shape, array.dtype)
-        return cla.to_device(self.queue, array)
+        result = self.empty(array.shape, array.dtype)
+        if array.size:
+            result.set(array)
+        return result
 
     def read_later(self, array: cla.Array) -> "PendingRead":
         """Enqueue a copy of ``array`` to the host without waiting for it

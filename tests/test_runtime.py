@@ -137,14 +137,37 @@ def test_missing_kernel_name_is_a_build_error(rt):
         rt.kernel("composite.cl", "no_such_kernel")
 
 
+@pytest.mark.parametrize("n", [0, 1, 3, 5, 9])
+def test_leading_views_share_the_buffer_and_match_numpy(rt, rng, n):
+    """``a[:n]`` (the quick view of runtime.DeviceArray) is the first n rows of
+    the same buffer, numpy's clamping included; a kernel run on it writes
+    the whole array's rows; other indices give pyopencl's views."""
+    host = rng.normal(size=(5, 3, 2)).astype(np.float32)
+    a = rt.to_device(host)
+    view = a[:n]
+    assert isinstance(view, runtime.DeviceArray) and view.base_data is a.base_data
+    assert (view.shape, view.strides, view.size, view.nbytes) == \
+        (host[:n].shape, host[:n].strides, host[:n].size, host[:n].nbytes)
+    np.testing.assert_array_equal(view.get(), host[:n])
+    kernel = rt.kernel("x.cl", "scale", "float", source=runtime.read_kernel_source("x.cl", SOURCE))
+    if view.size:
+        rt.launch(kernel, view.size, None, view, np.float32(2))
+    expected = host.copy()
+    expected[:n] *= 2
+    np.testing.assert_array_equal(a.get(), expected)
+    np.testing.assert_array_equal(a[1:4].get(), expected[1:4])
+    assert a[:n:2].shape == expected[:n:2].shape and a[:n:2].base_data is a.base_data
+    np.testing.assert_array_equal(a[2].get(), expected[2])
+
+
 def test_a_work_group_larger_than_the_device_allows_is_a_clear_error(rt):
     """Fixed local sizes are checked against the kernel's limit on the device
     (CL_KERNEL_WORK_GROUP_SIZE), not assumed to fit."""
     fresh = Runtime(rt.device)
     kernel = fresh.kernel("x.cl", "scale", "float", source=runtime.read_kernel_source("x.cl", SOURCE))
     x = fresh.to_device(np.ones(16, np.float32))
-    limit = kernel.get_work_group_info(cl.kernel_work_group_info.WORK_GROUP_SIZE, fresh.device)
-    fresh.launch(kernel, 16, min(16, limit), x, np.float32(2))
     fresh._group_limits[kernel] = 8  # as on a device that allows this kernel 8
+    fresh.launch(kernel, 16, 8, x, np.float32(2))
+    fresh.launch(kernel, 16, 8, x, np.float32(2))  # a checked size, not checked again
     with pytest.raises(DeviceError, match="scale runs work-groups of 16 work-items.*at most 8"):
         fresh.launch(kernel, 16, 16, x, np.float32(2))
