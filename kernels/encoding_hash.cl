@@ -241,7 +241,7 @@ INLINE void gathered_features(const cell_corners* corners, __global const real* 
 /* The same from a real_row a lane and corner: the rows are weighted
  * (row_weights) and summed lane-major [16][F] as they are read, and the
  * sums turned feature-major once, instead of every corner's rows (75k
- * samples, L = 16, T = 17, alone on two cores: 6.04-6.73 against 6.54-8.00
+ * samples, L = 16, T = 17, alone on two cores: 5.52-6.73 against 6.49-8.00
  * ms). Each value's products and sums are the same as gathered, in the same
  * order: the same bits. */
 INLINE void row_features(const cell_corners* corners, __global const real* table,
