@@ -455,7 +455,7 @@ class Runtime:
             return DeviceArray(self.queue, shape, dtype, data=one)
         return DeviceArray(self.queue, shape, dtype)
 
-    def zeros(self, shape, dtype) -> cla.Array:
+    def zeros(self, shape, dtype) -> DeviceArray:
         return self.clear(self.empty(shape, dtype))
 
     @functools.cached_property

@@ -166,7 +166,9 @@ INLINE void to_feature_major(real16 v[N_FEATURES])
 /* Each corner's weight repeated over the F features of a row, lane-major
  * like the rows (lane l's weight at l F .. l F + F - 1 of the F vectors).
  * The products are corners.weight's own (the same factors in the same
- * order). */
+ * order), formed from the six spread axis factors: spreading the eight
+ * finished weights instead measured 1.03x the forward's time (75k samples,
+ * T = 17, two A/B runs). */
 INLINE void row_weights(const cell_corners* corners, real16 weight[8][N_FEATURES])
 {
     real16 axis_weight[3][2][N_FEATURES];
